@@ -1,0 +1,145 @@
+"""The one small interface every solving method implements, and the registry that finds them.
+
+A formulation turns a `Problem` (library, mode graph, x0, xf, limits,
+options) into a `Result`. `Formulation.run` wraps `solve` with the
+verifier: a result is reported as solved only if the independent check of
+`paamp_bench.verify` passes; otherwise its status becomes error with the
+verifier's findings. Register a new method with `@register`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import traceback
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import ClassVar
+
+import numpy as np
+
+from paamp_bench.errors import InputError, require_finite
+from paamp_bench.graph import ModeGraph, mode_graph
+from paamp_bench.library import PolytopeLibrary
+from paamp_bench.results import Result
+from paamp_bench.verify import verify_plan
+
+REGISTRY: dict[str, type["Formulation"]] = {}
+DEFAULT_TIME_LIMIT = 60.0
+
+
+def register(cls: type["Formulation"]) -> type["Formulation"]:
+    """Class decorator: make a formulation available by its `name`."""
+    if not getattr(cls, "name", None):
+        raise TypeError(f"{cls.__name__} needs a name")
+    if cls.name in REGISTRY and REGISTRY[cls.name] is not cls:
+        raise ValueError(f"method name {cls.name!r} registered twice")
+    REGISTRY[cls.name] = cls
+    return cls
+
+
+def get_method(name: str) -> "Formulation":
+    if name not in REGISTRY:
+        raise InputError(f"unknown method {name!r}: available methods are {', '.join(sorted(REGISTRY))}")
+    return REGISTRY[name]()
+
+
+@dataclass
+class Problem:
+    """A planning query on one library: reach xf from x0 with segments from the library's polytopes."""
+
+    library: PolytopeLibrary
+    x0: np.ndarray
+    xf: np.ndarray
+    time_limit: float = DEFAULT_TIME_LIMIT
+    max_candidates: int | None = None
+    options: dict = field(default_factory=dict)
+    graph_estimator: str = "box-mc"
+
+    def __post_init__(self) -> None:
+        self.x0 = np.asarray(self.x0, dtype=float)
+        self.xf = np.asarray(self.xf, dtype=float)
+        for name in ("x0", "xf"):
+            v = getattr(self, name)
+            if v.shape != (2,):
+                raise InputError(f"{name} must be two numbers (q, qd), got {v.tolist()}")
+            require_finite(name, v)
+            system = self.library.system
+            if not (system.box_lower[0] <= v[0] <= system.box_upper[0]) or abs(v[1]) > system.c_max:
+                raise InputError(f"{name} = {v.tolist()} is outside the domain of system {system.id}: "
+                                 f"q in [{system.box_lower[0]:.4f}, {system.box_upper[0]:.4f}], "
+                                 f"|qd| <= {system.c_max:g}")
+        require_finite("time_limit", self.time_limit)
+        if self.time_limit <= 0:
+            raise InputError(f"time_limit must be > 0 seconds, got {self.time_limit}")
+        if self.max_candidates is not None and (isinstance(self.max_candidates, bool)
+                                                or int(self.max_candidates) != self.max_candidates
+                                                or self.max_candidates < 1):
+            raise InputError(f"max_candidates must be a positive integer, got {self.max_candidates}")
+
+    @cached_property
+    def graph(self) -> ModeGraph:
+        return mode_graph(self.library, self.graph_estimator)
+
+
+class Formulation(ABC):
+    """One solving method. Subclasses set `name`, `description` and implement `solve`."""
+
+    name: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    solver: ClassVar[str] = ""
+
+    @abstractmethod
+    def solve(self, problem: Problem) -> Result:
+        """Solve without verification (run() verifies)."""
+
+    def solver_version(self) -> str:
+        return ""
+
+    def base_result(self, problem: Problem, status: str, settings: dict, **kw) -> Result:
+        lib = problem.library
+        return Result(system=lib.system.to_json(), method=self.name, settings=settings, status=status,
+                      x0=problem.x0.tolist(), xf=problem.xf.tolist(), library=str(lib.path or ""),
+                      library_sha256=lib.sha256, solver=self.solver, solver_version=self.solver_version(), **kw)
+
+    def run(self, problem: Problem) -> Result:
+        """solve() then verify; exceptions in a backend become status error, not a traceback."""
+        try:
+            result = self.solve(problem)
+        except InputError:
+            raise
+        except Exception as exc:  # a backend failure is a result, not a crash
+            return self.base_result(problem, "error", dict(problem.options),
+                                    message=f"{type(exc).__name__}: {exc} | "
+                                            + traceback.format_exc(limit=2).strip().splitlines()[-1])
+        if result.sequence:
+            check = verify_plan(problem.library, problem.x0, problem.xf, result.sequence, result.omegas)
+            result.verification = check.to_dict()
+            if result.status == "solved" and not check.ok:
+                result.status = "error"
+                result.message = "verification failed: " + "; ".join(check.failures)
+        elif result.status == "solved":
+            result.status = "error"
+            result.message = "solver reported success without a trajectory"
+        if result.l is not None and result.lT is None:
+            result.lT = result.l * float(problem.library.system.T)
+        return result
+
+
+class Stopwatch:
+    """Monotonic wall-clock timer in milliseconds."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+
+    @property
+    def ms(self) -> float:
+        return (time.perf_counter() - self.start) * 1e3
+
+    def expired(self, seconds: float) -> bool:
+        return time.perf_counter() - self.start >= seconds
+
+
+def finite_or_none(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)

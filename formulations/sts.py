@@ -1,0 +1,150 @@
+"""Sequence-then-solve: the paper's Algorithm 1.
+
+G_full = G + v_x0 + v_xf (boundary pruning: v_x0 -> j iff x0 in X_0(S_j),
+j -> v_xf iff xf in X_f(S_j)); candidates are k-shortest walks under the
+volume-heuristic costs l(i, j) (Sec. V-C); each candidate is checked by the LP
+of eq. (7) with pi fixed; the first admissible one is returned with its omegas.
+
+Timing follows the paper: t_init covers G_full (boundary edges, costs, the
+walk generator with its cost-to-go); t_solve covers the loop of candidate pops
+and LP checks until the first admissible sequence, including its omegas.
+The mode graph itself (projections, edges, volumes) is built once per library
+and reported as t_build.
+
+Options: lmax (9), lmin (1), kmax (2), prune (True: drop edges with volume
+below mu, as the paper does), max_segments (12), precondition (False: test
+each partial walk's forward reachable set from x0 before extending it).
+"""
+
+from __future__ import annotations
+
+import highspy
+import numpy as np
+
+from paamp_bench.builder import FormulationBuilder
+from paamp_bench.errors import InputError
+from paamp_bench.graph import WalkSearch
+from paamp_bench.lp import highs_lp, highs_version, new_highs
+
+from .base import Formulation, Problem, Stopwatch, register
+
+DEFAULTS = {"lmax": 9.0, "lmin": 1.0, "kmax": 2.0, "prune": True, "max_segments": 12, "precondition": False}
+
+
+class SequenceLP:
+    """The fixed-sequence LP (eq. (7) with pi fixed) on one reused, presolve-off Highs object."""
+
+    def __init__(self, builder: FormulationBuilder):
+        self.builder = builder
+        self.h = new_highs()
+        self.h.setOptionValue("presolve", "off")
+        self.count = 0
+
+    def solve(self, sequence, x0, xf) -> tuple[bool, np.ndarray | None]:
+        """(admissible, omegas (l, n) or None). xf None tests only forward reachability from x0."""
+        model = self.builder.sequence_lp(sequence, x0, xf)
+        self.h.passModel(highs_lp(model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi))
+        self.h.run()
+        self.count += 1
+        if self.h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return False, None
+        x = np.asarray(self.h.getSolution().col_value)
+        return True, x[model.omega_cols]
+
+
+def parse_options(options: dict) -> dict:
+    opts = dict(DEFAULTS)
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise InputError(f"unknown sts option(s) {sorted(unknown)}: valid are {sorted(DEFAULTS)}")
+    opts.update(options)
+    for key in ("lmax", "lmin", "kmax"):
+        try:
+            opts[key] = float(opts[key])
+        except (TypeError, ValueError):
+            raise InputError(f"{key} must be a number, got {opts[key]!r}") from None
+        if not np.isfinite(opts[key]) or opts[key] <= 0:
+            raise InputError(f"{key} must be a positive finite number, got {opts[key]}")
+    if opts["lmax"] < opts["lmin"]:
+        raise InputError(f"lmax ({opts['lmax']}) must be >= lmin ({opts['lmin']})")
+    if int(opts["max_segments"]) != opts["max_segments"] or opts["max_segments"] < 1:
+        raise InputError(f"max_segments must be a positive integer, got {opts['max_segments']}")
+    opts["max_segments"] = int(opts["max_segments"])
+    opts["prune"] = bool(opts["prune"])
+    opts["precondition"] = bool(opts["precondition"])
+    return opts
+
+
+@register
+class SequenceThenSolve(Formulation):
+    name = "sts"
+    description = "paper Algorithm 1: volume-heuristic k-shortest walks + fixed-sequence LP (highspy)"
+    solver = "highs"
+
+    def solver_version(self) -> str:
+        return highs_version()
+
+    def solve(self, problem: Problem) -> "Result":  # noqa: F821
+        opts = parse_options(problem.options)
+        settings = dict(opts, max_candidates=problem.max_candidates, time_limit=problem.time_limit)
+        build = Stopwatch()
+        graph = problem.graph
+        builder = FormulationBuilder(problem.library)
+        t_build = build.ms
+        x0, xf = problem.x0, problem.xf
+
+        init = Stopwatch()
+        starts = graph.starts(x0)
+        goals = graph.goals(xf)
+        if len(starts) == 0 or len(goals) == 0:
+            which = "x0" if len(starts) == 0 else "xf"
+            point = x0 if len(starts) == 0 else xf
+            proj = "X_0" if which == "x0" else "X_f"
+            return self.base_result(problem, "not_found", settings, k=0, t_init_ms=init.ms, t_build_ms=t_build,
+                                    message=f"{which} = {point.tolist()} is not in {proj}(S_j) of any polytope "
+                                            "of this library: no candidate sequence exists")
+        edges, costs, fit = graph.edge_costs(opts["lmax"], opts["lmin"], opts["kmax"], opts["prune"])
+        succ: list[list[tuple[int, float]]] = [[] for _ in range(graph.m)]
+        for (i, j), c in zip(edges, costs):
+            succ[i].append((int(j), float(c)))
+        lp = SequenceLP(builder)
+        pre = None
+        if opts["precondition"]:
+            def pre(prefix: list[int]) -> bool:
+                return lp.solve(prefix, x0, None)[0]
+        search = WalkSearch(succ, starts, goals, opts["lmin"], opts["max_segments"], precondition=pre)
+        t_init = init.ms
+
+        clock = Stopwatch()
+        k = 0
+        status, walk, omegas, message = "not_found", [], None, ""
+        limit = problem.max_candidates
+        for walk_candidate, _cost in search:
+            k += 1
+            ok, W = lp.solve(walk_candidate, x0, xf)
+            if ok:
+                status, walk, omegas = "solved", walk_candidate, W
+                break
+            if limit is not None and k >= limit:
+                message = f"max_candidates = {limit} reached without an admissible sequence"
+                break
+            if clock.expired(problem.time_limit):
+                status = "timeout"
+                message = f"time limit {problem.time_limit:g} s reached after {k} candidates"
+                break
+        else:
+            message = (f"every walk of at most {opts['max_segments']} segments in G_full was tested "
+                       f"({k} candidates{'; edges below mu pruned' if opts['prune'] else ''}): none admissible")
+        t_solve = clock.ms
+        stats = dict(search.stats, lps=lp.count, **{f"cost_{k_}": v for k_, v in fit.items()})
+        res = self.base_result(problem, status, settings, k=k, t_solve_ms=t_solve, t_init_ms=t_init,
+                               t_build_ms=t_build, lps=lp.count, message=message)
+        res.model_size = {"edges_kept": fit["kept"], "edges_total": fit["total"], "starts": int(len(starts)),
+                          "goals": int(len(goals))}
+        res.settings["search_stats"] = stats
+        if status == "solved":
+            res.sequence = [int(i) for i in walk]
+            res.omegas = omegas.tolist()
+            res.l = len(walk)
+            res.lT = len(walk) * float(problem.library.system.T)
+        return res

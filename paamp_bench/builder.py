@@ -1,0 +1,273 @@
+"""The one sparse formulation builder: library + (x0, xf) + horizon -> LP/MILP arrays.
+
+Every formulation compiles from here (sequence-then-solve's fixed-sequence
+LP, big-M, convex hull, branch-and-bound), so the constraint assembly exists
+once. The arrays describe
+
+    min c.x  s.t.  row_lo <= A x <= row_hi,  col_lo <= x <= col_hi,  x_j integer for integrality_j = 1
+
+with the segment parameters omega_s (s = 1..l) in the columns `omega_cols`.
+Shared by all forms (paper eq. (7)):
+
+    H(0) omega_1 = x0,   H(T) omega_l = xf             (boundary,  H_b omega = x_b)
+    H(T) omega_s - H(0) omega_{s+1} = 0                (continuity, H_c omega = 0)
+
+and the membership omega_s in S_{pi_s} is written as
+- sequence LP: A_{pi_s} omega_s <= b_{pi_s} for a fixed sequence pi;
+- big-M: A_i omega_s + M_i z_si <= b_i + M_i, sum_i z_si = 1, with a per-row
+  M_i = max over the library's bounding box of A_i omega - b_i;
+- convex hull: omega_s = sum_i omega_si, A_i omega_si <= b_i z_si,
+  lo_i z_si <= omega_si <= hi_i z_si (lo_i, hi_i the bounding box of S_i),
+  sum_i z_si = 1;
+- graph-aware (either MILP): z_{s+1,j} <= sum_{i in pred(j)} z_si, which forbids
+  every transition that is not an edge of the mode graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+from .errors import InputError
+from .library import PolytopeLibrary
+from .lp import INF, PolytopeLP
+
+
+@dataclass
+class ModelArrays:
+    """One LP/MILP in array form, plus where the omegas and binaries sit."""
+
+    c: np.ndarray
+    A: sp.csr_matrix
+    row_lo: np.ndarray
+    row_hi: np.ndarray
+    col_lo: np.ndarray
+    col_hi: np.ndarray
+    integrality: np.ndarray
+    omega_cols: np.ndarray  # (l, n)
+    z_cols: np.ndarray | None = None  # (l, m) for MILPs
+    form: str = "sequence"
+    info: dict = field(default_factory=dict)
+
+    @property
+    def shape(self) -> dict:
+        return {"rows": int(self.A.shape[0]), "cols": int(self.A.shape[1]),
+                "binaries": int(self.integrality.sum()), "nonzeros": int(self.A.nnz)}
+
+
+class FormulationBuilder:
+    """Precomputes per-library blocks so that each model is a few numpy concatenations."""
+
+    def __init__(self, library: PolytopeLibrary):
+        self.library = library
+        seg = library.system.segment
+        self.n = library.n
+        self.m = library.m
+        self.H0 = seg.H0
+        self.HT = seg.HT
+        name = library.path or "library"
+        if not (np.all(np.isfinite(library.A)) and np.all(np.isfinite(library.b))):
+            raise InputError(f"{name}: the library contains NaN or inf; it cannot be compiled")
+        self._csr = sp.csr_matrix(library.A)
+        self._row_start = library.row_start
+        # per-polytope CSR pieces, so that a sequence LP is a handful of concatenations
+        self._blocks = []
+        for i in range(self.m):
+            blk = self._csr[self._row_start[i]:self._row_start[i + 1]]
+            self._blocks.append((np.diff(blk.indptr), blk.indices.astype(np.int32), blk.data,
+                                 library.b[self._row_start[i]:self._row_start[i + 1]]))
+        self._linking_cache: dict = {}
+        self._box = (library.system.box_lower, library.system.box_upper)
+
+    def _check_bounded(self) -> None:
+        lo, hi = self.bounding_boxes
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            bad = int(np.where(~np.all(np.isfinite(lo) & np.isfinite(hi), axis=1))[0][0])
+            name = self.library.path or "library"
+            raise InputError(f"{name}: polytope {bad} is unbounded or empty; big-M and hull need bounded sets")
+
+    @cached_property
+    def bounding_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-polytope axis-aligned bounding boxes (m, n) each, 2 n LPs per polytope."""
+        lo = np.empty((self.m, self.n))
+        hi = np.empty((self.m, self.n))
+        eye = np.eye(self.n)
+        for i, (Ai, bi) in enumerate(self.library.polytopes()):
+            lp = PolytopeLP(Ai, bi)
+            lo[i], hi[i] = lp.ranges(eye)
+        return lo, hi
+
+    @cached_property
+    def union_box(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.bounding_boxes
+        return lo.min(axis=0), hi.max(axis=0)
+
+    @cached_property
+    def big_m(self) -> np.ndarray:
+        """Per-row M_r = max over the union's bounding box of A_r omega - b_r (>= 0)."""
+        lo, hi = self.union_box
+        A = self.library.A
+        return np.maximum(np.maximum(A * hi, A * lo).sum(axis=1) - self.library.b, 0.0)
+
+    # ---- shared rows -------------------------------------------------------------------------
+    def _linking(self, l: int, omega_cols: np.ndarray, x0: np.ndarray, xf: np.ndarray):
+        """Boundary and continuity rows (COO pieces) for omegas in `omega_cols` (l, n)."""
+        n = self.n
+        rows, cols, vals, rhs = [], [], [], []
+        r = 0
+
+        def put(mat: np.ndarray, seg_index: int, row0: int) -> None:
+            rr, cc = np.nonzero(mat)
+            rows.append(rr + row0)
+            cols.append(omega_cols[seg_index][cc])
+            vals.append(mat[rr, cc])
+
+        put(self.H0, 0, r)
+        rhs.append(np.asarray(x0, float))
+        r += 2
+        for s in range(l - 1):
+            put(self.HT, s, r)
+            put(-self.H0, s + 1, r)
+            rhs.append(np.zeros(2))
+            r += 2
+        if xf is not None:
+            put(self.HT, l - 1, r)
+            rhs.append(np.asarray(xf, float))
+            r += 2
+        del n
+        return (np.concatenate(rows), np.concatenate(cols), np.concatenate(vals), np.concatenate(rhs), r)
+
+    def _linking_csr(self, l: int, with_goal: bool):
+        """Row lengths, column indices and values of the linking rows for l segments (cached)."""
+        key = (l, with_goal)
+        if key not in self._linking_cache:
+            omega_cols = np.arange(l * self.n).reshape(l, self.n)
+            rows, cols, vals, _, nrows = self._linking(l, omega_cols, np.zeros(2), np.zeros(2) if with_goal else None)
+            A = sp.csr_matrix((vals, (rows, cols)), shape=(nrows, l * self.n))
+            self._linking_cache[key] = (np.diff(A.indptr), A.indices.astype(np.int32), A.data)
+        return self._linking_cache[key]
+
+    # ---- fixed sequence (paper eq. (7) with pi fixed) -------------------------------------------
+    def sequence_lp(self, sequence, x0, xf) -> ModelArrays:
+        """The LP of a fixed sequence pi: omega_s in S_{pi_s}, linking rows.
+
+        With xf None the final boundary row is left out: the LP is then
+        feasible iff the forward reachable set of pi from x0 is non-empty
+        (the runtime pre-condition of paper Sec. IV-A). Column bounds are the
+        domain box, which contains every polytope.
+        """
+        seq = np.asarray(sequence, dtype=int)
+        l = len(seq)
+        if l == 0:
+            raise InputError("a sequence needs at least one polytope")
+        n = self.n
+        lens, idx, val = self._linking_csr(l, xf is not None)
+        blocks = [self._blocks[i] for i in seq]
+        row_len = np.concatenate([lens] + [bk[0] for bk in blocks])
+        indices = np.concatenate([idx] + [bk[1] + s * n for s, bk in enumerate(blocks)])
+        data = np.concatenate([val] + [bk[2] for bk in blocks])
+        b = np.concatenate([bk[3] for bk in blocks])
+        indptr = np.concatenate([[0], np.cumsum(row_len)])
+        rhs = np.concatenate([np.asarray(x0, float), np.zeros(2 * (l - 1))]
+                             + ([np.asarray(xf, float)] if xf is not None else []))
+        A = sp.csr_matrix((data, indices, indptr), shape=(len(row_len), l * n))
+        row_lo = np.concatenate([rhs, np.full(len(b), -INF)])
+        row_hi = np.concatenate([rhs, b])
+        lo, hi = self._box
+        return ModelArrays(np.zeros(l * n), A, row_lo, row_hi, np.tile(lo, l), np.tile(hi, l),
+                           np.zeros(l * n, dtype=np.int8), np.arange(l * n).reshape(l, n), form="sequence",
+                           info={"sequence": seq.tolist()})
+
+    # ---- MILPs ------------------------------------------------------------------------------
+    def milp(self, l: int, x0, xf, form: str = "bigm", predecessors: list[np.ndarray] | None = None,
+             objective: str = "feasibility") -> ModelArrays:
+        """Big-M or convex-hull MILP over a horizon of l segments (optionally graph-aware)."""
+        if form not in ("bigm", "hull"):
+            raise InputError(f"unknown MILP form {form!r}: choose bigm or hull")
+        if not isinstance(l, (int, np.integer)) or l < 1:
+            raise InputError(f"horizon l must be a positive integer, got {l!r}")
+        self._check_bounded()
+        n, m = self.n, self.m
+        lib = self.library
+        omega_cols = np.arange(l * n).reshape(l, n)
+        z_cols = l * n + np.arange(l * m).reshape(l, m)
+        ncols = l * n + l * m
+        if form == "hull":
+            dis_cols = ncols + np.arange(l * m * n).reshape(l, m, n)
+            ncols += l * m * n
+        lr, lc, lv, lrhs, r = self._linking(l, omega_cols, x0, xf)
+        rows, cols, vals = [lr], [lc], [lv]
+        lo_rows, hi_rows = [lrhs], [lrhs]
+        R = lib.A.shape[0]
+        coo = self._csr.tocoo()
+        owner = lib.owner
+        for s in range(l):
+            if form == "bigm":
+                # A_r omega_s + M_r z_{s,owner(r)} <= b_r + M_r
+                rows += [coo.row + r, np.arange(R) + r]
+                cols += [omega_cols[s][coo.col], z_cols[s][owner]]
+                vals += [coo.data, self.big_m]
+                lo_rows.append(np.full(R, -INF))
+                hi_rows.append(lib.b + self.big_m)
+                r += R
+            else:
+                # A_r omega_{s,i} - b_r z_{s,i} <= 0
+                rows += [coo.row + r, np.arange(R) + r]
+                cols += [dis_cols[s][owner[coo.row], coo.col], z_cols[s][owner]]
+                vals += [coo.data, -lib.b]
+                lo_rows.append(np.full(R, -INF))
+                hi_rows.append(np.zeros(R))
+                r += R
+                # omega_s - sum_i omega_si = 0
+                rows += [np.arange(n) + r, np.repeat(np.arange(n), m) + r]
+                cols += [omega_cols[s], dis_cols[s].T.ravel()]
+                vals += [np.ones(n), -np.ones(n * m)]
+                lo_rows.append(np.zeros(n))
+                hi_rows.append(np.zeros(n))
+                r += n
+                # lo_i z_si <= omega_si <= hi_i z_si
+                blo, bhi = self.bounding_boxes
+                k = m * n
+                ii = np.repeat(np.arange(m), n)
+                rows += [np.arange(k) + r, np.arange(k) + r, np.arange(k) + r + k, np.arange(k) + r + k]
+                cols += [dis_cols[s].ravel(), z_cols[s][ii], dis_cols[s].ravel(), z_cols[s][ii]]
+                vals += [np.ones(k), -bhi.ravel(), -np.ones(k), blo.ravel()]
+                lo_rows.append(np.full(2 * k, -INF))
+                hi_rows.append(np.zeros(2 * k))
+                r += 2 * k
+            # exactly one polytope per segment
+            rows.append(np.full(m, r))
+            cols.append(z_cols[s])
+            vals.append(np.ones(m))
+            lo_rows.append(np.ones(1))
+            hi_rows.append(np.ones(1))
+            r += 1
+        if predecessors is not None:
+            for s in range(l - 1):
+                for j in range(m):
+                    pred = np.asarray(predecessors[j], dtype=int)
+                    rows += [np.full(1 + len(pred), r)]
+                    cols += [np.concatenate([[z_cols[s + 1][j]], z_cols[s][pred]])]
+                    vals += [np.concatenate([[1.0], -np.ones(len(pred))])]
+                    lo_rows.append(np.full(1, -INF))
+                    hi_rows.append(np.zeros(1))
+                    r += 1
+        A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r, ncols))
+        ulo, uhi = self.union_box
+        col_lo = np.concatenate([np.tile(ulo, l), np.zeros(l * m)])
+        col_hi = np.concatenate([np.tile(uhi, l), np.ones(l * m)])
+        integrality = np.concatenate([np.zeros(l * n, dtype=np.int8), np.ones(l * m, dtype=np.int8)])
+        if form == "hull":
+            blo, bhi = self.bounding_boxes
+            col_lo = np.concatenate([col_lo, np.tile(np.minimum(blo, 0.0).ravel(), l)])
+            col_hi = np.concatenate([col_hi, np.tile(np.maximum(bhi, 0.0).ravel(), l)])
+            integrality = np.concatenate([integrality, np.zeros(l * m * n, dtype=np.int8)])
+        c = np.zeros(ncols)
+        if objective != "feasibility":
+            raise InputError(f"unknown objective {objective!r}: only 'feasibility' is implemented")
+        return ModelArrays(c, A, np.concatenate(lo_rows), np.concatenate(hi_rows), col_lo, col_hi,
+                           integrality, omega_cols, z_cols, form=form,
+                           info={"l": l, "graph_aware": predecessors is not None})

@@ -1,0 +1,61 @@
+"""The command line: tables, JSON, and one-line errors with exit code 2."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from paamp_bench.cli import main
+
+
+def run(*args):
+    p = subprocess.run([sys.executable, "-m", "paamp_bench", *args], capture_output=True, text=True, timeout=600)
+    return p.returncode, p.stdout, p.stderr
+
+
+def test_help_lists_subcommands():
+    code, out, _ = run("--help")
+    assert code == 0
+    for cmd in ("systems", "methods", "decompose", "library-stats", "solve", "run-all", "report", "regress"):
+        assert cmd in out
+
+
+def test_systems_table_and_json():
+    code, out, _ = run("systems")
+    assert code == 0 and "u_max" in out
+    code, out, _ = run("systems", "--json")
+    data = json.loads(out)
+    assert [s["id"] for s in data] == list(range(1, 9))
+    assert data[7]["n"] == 6 and data[7]["T"] == 1.0 and data[7]["u_max"] == 0.6 and data[7]["n_samples"] == 11
+    assert len(data[7]["sample_times"]) == 11
+
+
+def test_methods_json_lists_registry():
+    from formulations import REGISTRY
+
+    code, out, _ = run("methods", "--json")
+    assert code == 0 and json.loads(out) == sorted(REGISTRY)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["solve", "--system", "9"], "unknown system '9'"),
+    (["solve", "--system", "x"], "unknown system 'x'"),
+    (["solve", "--system", "8", "--method", "nope"], "unknown method 'nope'"),
+    (["solve", "--system", "8", "--time-limit", "nan"], "--time-limit must be finite"),
+    (["solve", "--system", "8", "--time-limit", "0"], "time_limit must be > 0"),
+    (["solve", "--system", "8", "--time-limit", "-3"], "time_limit must be > 0"),
+    (["solve", "--system", "8", "--x0", "inf", "0"], "--x0 must be finite"),
+    (["solve", "--system", "8", "--x0", "12", "0"], "outside the domain"),
+    (["solve", "--system", "8", "--lmax", "-1"], "lmax must be a positive"),
+    (["solve", "--system", "8", "--max-candidates", "0"], "--max-candidates must be a positive integer"),
+    (["solve", "--system", "8", "--library", "/nonexistent.npz"], "library file not found"),
+    (["decompose", "--system", "0"], "unknown system '0'"),
+    (["frobnicate"], "invalid choice"),
+])
+def test_bad_input_one_line_exit_2(args, needle, capsys):
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 2
+    assert needle in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err

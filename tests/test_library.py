@@ -1,0 +1,172 @@
+"""The committed polytope libraries: loadable, sound, certified, covering x0 and xf; bad files refused."""
+
+import json
+import shutil
+import zipfile
+
+import numpy as np
+import pytest
+
+from paamp_bench.certify import certificate
+from paamp_bench.errors import LibraryError
+from paamp_bench.library import (default_library_path, library_stats, load_library, reaches,
+                                 sample_polytope)
+from paamp_bench.lp import chebyshev_ball, remove_redundant
+from paamp_bench.systems import SYSTEMS
+
+X0, XF = np.zeros(2), np.array([np.pi, 0.0])
+
+
+@pytest.mark.parametrize("sid", sorted(SYSTEMS))
+def test_library_covers_x0_and_xf(libraries, sid):
+    lib = libraries[sid]
+    assert lib.m >= 20
+    assert len(reaches(lib, X0, at_end=False)) > 0
+    assert len(reaches(lib, XF, at_end=True)) > 0
+
+
+@pytest.mark.parametrize("sid", sorted(SYSTEMS))
+def test_soundness_by_sampling_inside_polytopes(libraries, sid):
+    """At least 1e5 hit-and-run points inside the polytopes all respect |u(t_k)| <= u_max."""
+    lib = libraries[sid]
+    rng = np.random.default_rng(sid)
+    per = int(np.ceil(100_000 / lib.m))
+    worst = 0.0
+    total = 0
+    for i in range(lib.m):
+        Ai, bi = lib.polytope(i)
+        pts = sample_polytope(Ai, bi, per, rng, lib.centres[i])
+        assert np.all(pts @ Ai.T <= bi + 1e-9)
+        worst = max(worst, float(lib.system.segment.max_abs_torque(pts).max()))
+        total += len(pts)
+    assert total >= 100_000
+    assert worst <= lib.system.u_max
+
+
+@pytest.mark.parametrize("sid", sorted(SYSTEMS))
+def test_certificates_reverified(libraries, sid):
+    """Re-derive each stored chord-band certificate from the polytope and its stored slopes."""
+    lib = libraries[sid]
+    for i in range(lib.m):
+        Ai, bi = lib.polytope(i)
+        bound, _ = certificate(lib.system, Ai, bi, lib.band_slopes[i])
+        assert bound <= lib.certificates[i] + 1e-9
+        assert bound <= lib.system.u_max
+
+
+def test_certificate_is_a_true_upper_bound(libraries, rng):
+    """The certificate bounds the sampled torque from above, and is not absurdly loose."""
+    lib = libraries[3]
+    for i in range(0, lib.m, 7):
+        Ai, bi = lib.polytope(i)
+        pts = sample_polytope(Ai, bi, 2000, rng, lib.centres[i])
+        sampled = lib.system.segment.max_abs_torque(pts).max()
+        assert sampled <= lib.certificates[i] + 1e-12
+        assert lib.certificates[i] <= sampled + 0.5
+
+
+@pytest.mark.parametrize("sid", [1, 8])
+def test_polytopes_bounded_nonempty_irredundant(libraries, sid):
+    lib = libraries[sid]
+    for i in range(0, lib.m, 5):
+        Ai, bi = lib.polytope(i)
+        centre, radius = chebyshev_ball(Ai, bi)
+        assert centre is not None and 0 < radius < np.inf
+        A2, _ = remove_redundant(Ai, bi)
+        assert len(A2) == len(Ai)
+
+
+def test_library_stats_dataframe(libraries):
+    df = library_stats(libraries[8], samples=100_000)
+    row = df.iloc[0]
+    assert row.m == libraries[8].m and row.x0_covered and row.xf_covered
+    assert 0 <= row.coverage_of_W_d <= 1 and row.coverage_se < 0.05
+    # polytopes lie inside W_d, so they cannot fill more of the box than W_d does
+    assert row.polytope_fraction_of_box <= row.W_d_fraction_of_box
+    assert row.max_certificate <= row.u_max
+
+
+def test_rebuild_is_deterministic():
+    """The one fresh build in the suite: system 8 rebuilt from seed 0 has the committed hash."""
+    from paamp_bench.decompose import decompose
+
+    committed = load_library(default_library_path(8), 8)
+    rebuilt = decompose(8, "paper", 0, progress=False)
+    assert rebuilt.sha256 == committed.sha256
+
+
+# ---- bad files ---------------------------------------------------------------------------------
+@pytest.fixture
+def copy8(tmp_path):
+    dst = tmp_path / "lib8.npz"
+    shutil.copy(default_library_path(8), dst)
+    return dst
+
+
+def _rewrite(path, **changes):
+    with np.load(path, allow_pickle=False) as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays.update(changes)
+    np.savez(path, **arrays)
+
+
+def test_truncated_file_refused(copy8):
+    data = copy8.read_bytes()
+    copy8.write_bytes(data[: len(data) // 2])
+    with pytest.raises(LibraryError, match="lib8.npz"):
+        load_library(copy8)
+
+
+def test_tampered_arrays_refused(copy8):
+    with np.load(copy8, allow_pickle=False) as d:
+        b = d["b"].copy()
+    b[3] += 0.5
+    _rewrite(copy8, b=b)
+    with pytest.raises(LibraryError, match="lib8.npz.*hash mismatch"):
+        load_library(copy8)
+
+
+def test_tampered_certificates_refused(copy8):
+    with np.load(copy8, allow_pickle=False) as d:
+        c = d["certificates"].copy()
+    c[0] = 0.0
+    _rewrite(copy8, certificates=c)
+    with pytest.raises(LibraryError, match="hash mismatch"):
+        load_library(copy8)
+
+
+def test_nan_refused(copy8):
+    with np.load(copy8, allow_pickle=False) as d:
+        A = d["A"].copy()
+    A[0, 0] = np.nan
+    _rewrite(copy8, A=A)
+    with pytest.raises(LibraryError, match="lib8.npz.*NaN"):
+        load_library(copy8)
+
+
+def test_wrong_system_refused(copy8):
+    with pytest.raises(LibraryError, match="for system 8, not system 3"):
+        load_library(copy8, 3)
+
+
+def test_object_arrays_never_unpickled(copy8):
+    _rewrite(copy8, meta=np.array([{"evil": 1}], dtype=object))
+    with pytest.raises(LibraryError, match="lib8.npz"):
+        load_library(copy8)
+
+
+def test_missing_and_not_a_library(tmp_path):
+    with pytest.raises(LibraryError, match="not found"):
+        load_library(tmp_path / "nope.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(LibraryError, match="not a polytope library"):
+        load_library(tmp_path / "other.npz")
+
+
+def test_meta_lies_about_system(copy8):
+    with np.load(copy8, allow_pickle=False) as d:
+        meta = json.loads(str(d["meta"][()]))
+    meta["system"]["u_max"] = 5.0
+    _rewrite(copy8, meta=np.array(json.dumps(meta)))
+    with pytest.raises(LibraryError, match="differ from Table-I system 8"):
+        load_library(copy8)
