@@ -24,26 +24,30 @@ import numpy as np
 from paamp_bench.builder import FormulationBuilder
 from paamp_bench.errors import InputError
 from paamp_bench.graph import WalkSearch
-from paamp_bench.lp import highs_lp, highs_version, new_highs
+from paamp_bench.lp import highs_version, new_highs, pass_arrays
 
 from .base import Formulation, Problem, Stopwatch, register
 
-DEFAULTS = {"lmax": 9.0, "lmin": 1.0, "kmax": 2.0, "prune": True, "max_segments": 12, "precondition": False}
+DEFAULTS = {"lmax": 9.0, "lmin": 1.0, "kmax": 2.0, "prune": True, "max_segments": 12, "precondition": False,
+            "volume_scale": "root", "presolve": "off"}
 
 
 class SequenceLP:
     """The fixed-sequence LP (eq. (7) with pi fixed) on one reused, presolve-off Highs object."""
 
-    def __init__(self, builder: FormulationBuilder):
+    def __init__(self, builder: FormulationBuilder, presolve: str = "off"):
         self.builder = builder
         self.h = new_highs()
-        self.h.setOptionValue("presolve", "off")
+        self.h.setOptionValue("presolve", presolve)
+        # measured on this library's sequence LPs: Dantzig pricing and no scaling are the fastest dual simplex
+        self.h.setOptionValue("simplex_dual_edge_weight_strategy", 0)
+        self.h.setOptionValue("simplex_scale_strategy", 0)
         self.count = 0
 
     def solve(self, sequence, x0, xf) -> tuple[bool, np.ndarray | None]:
         """(admissible, omegas (l, n) or None). xf None tests only forward reachability from x0."""
         model = self.builder.sequence_lp(sequence, x0, xf)
-        self.h.passModel(highs_lp(model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi))
+        pass_arrays(self.h, model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi)
         self.h.run()
         self.count += 1
         if self.h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
@@ -72,6 +76,10 @@ def parse_options(options: dict) -> dict:
     opts["max_segments"] = int(opts["max_segments"])
     opts["prune"] = bool(opts["prune"])
     opts["precondition"] = bool(opts["precondition"])
+    if opts["volume_scale"] not in ("raw", "root", "log"):
+        raise InputError(f"volume_scale must be raw, root or log, got {opts['volume_scale']!r}")
+    if opts["presolve"] not in ("on", "off"):
+        raise InputError(f"presolve must be on or off, got {opts['presolve']!r}")
     return opts
 
 
@@ -103,11 +111,12 @@ class SequenceThenSolve(Formulation):
             return self.base_result(problem, "not_found", settings, k=0, t_init_ms=init.ms, t_build_ms=t_build,
                                     message=f"{which} = {point.tolist()} is not in {proj}(S_j) of any polytope "
                                             "of this library: no candidate sequence exists")
-        edges, costs, fit = graph.edge_costs(opts["lmax"], opts["lmin"], opts["kmax"], opts["prune"])
+        edges, costs, fit = graph.edge_costs(opts["lmax"], opts["lmin"], opts["kmax"], opts["prune"],
+                                             opts["volume_scale"])
         succ: list[list[tuple[int, float]]] = [[] for _ in range(graph.m)]
         for (i, j), c in zip(edges, costs):
             succ[i].append((int(j), float(c)))
-        lp = SequenceLP(builder)
+        lp = SequenceLP(builder, opts["presolve"])
         pre = None
         if opts["precondition"]:
             def pre(prefix: list[int]) -> bool:

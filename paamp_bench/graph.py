@@ -174,9 +174,23 @@ class ModeGraph:
         return np.array([j for j, poly in enumerate(self.xf_polygons) if poly.distance(p) <= tol], dtype=int)
 
     def edge_costs(self, l_max: float, l_min: float = 1.0, k_max: float = 2.0,
-                   prune: bool = True) -> tuple[np.ndarray, np.ndarray, dict]:
-        """(edges kept, their costs l(i,j), fit info) of paper Sec. V-C."""
-        vol = self.volumes
+                   prune: bool = True, scale: str = "root") -> tuple[np.ndarray, np.ndarray, dict]:
+        """(edges kept, their costs l(i,j), fit info) of paper Sec. V-C.
+
+        `scale` is what the normal is fitted to: "raw" volumes (the paper's
+        words), "root" = vol^(1/dim) (the side of the cube of equal volume) or
+        "log" volumes. Raw volumes of 8-10-dimensional sets span tens of orders
+        of magnitude, so a normal fitted to them is set by a few edges (see README).
+        """
+        dim = 2 * self.library.n - 2
+        if scale == "raw":
+            vol = self.volumes
+        elif scale == "root":
+            vol = self.volumes ** (1.0 / dim)
+        elif scale == "log":
+            vol = np.log(np.maximum(self.volumes, 1e-300))
+        else:
+            raise ValueError(f"unknown volume scale {scale!r}: raw, root or log")
         mu, sigma = float(vol.mean()), float(vol.std())
         top = mu + k_max * sigma
         frac = np.clip((vol - mu) / (top - mu), 0.0, 1.0) if top > mu else np.ones_like(vol)

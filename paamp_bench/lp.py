@@ -83,6 +83,23 @@ def highs_lp(
     return lp
 
 
+def pass_arrays(h: highspy.Highs, cost: np.ndarray, A: sp.csr_matrix, row_lower: np.ndarray,
+                row_upper: np.ndarray, col_lower: np.ndarray, col_upper: np.ndarray,
+                integrality: np.ndarray | None = None) -> None:
+    """Load a minimisation model into `h` through highspy's array overload of passModel.
+
+    Measured on sequence LPs of about 340 rows x 30 columns: the HighsLp
+    attribute path spends about 0.3 ms per model converting arrays, this one
+    almost nothing.
+    """
+    ncol = A.shape[1]
+    integ = np.zeros(ncol, dtype=np.int32) if integrality is None else np.asarray(integrality, dtype=np.int32)
+    status = h.passModel(ncol, A.shape[0], A.nnz, 2, 1, 0.0, cost, col_lower, col_upper, row_lower, row_upper,
+                         A.indptr[:-1].astype(np.int32), A.indices.astype(np.int32), A.data, integ)
+    if status == highspy.HighsStatus.kError:
+        raise RuntimeError("HiGHS refused the model (passModel returned kError)")
+
+
 class PolytopeLP:
     """A Highs object loaded with {x : A x <= b} (free columns), for repeated objectives."""
 
