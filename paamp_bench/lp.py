@@ -21,7 +21,7 @@ _BANNER_SHOWN = False
 
 
 @contextlib.contextmanager
-def _quiet_fd1():
+def quiet_stdout():
     """Silence file descriptor 1 (HiGHS prints its banner from C++ on first use)."""
     sys.stdout.flush()
     saved = os.dup(1)
@@ -38,7 +38,7 @@ def new_highs(threads: int = 1) -> highspy.Highs:
     """A silent, single-threaded Highs (stdout stays clean for --json output)."""
     global _BANNER_SHOWN
     if not _BANNER_SHOWN:
-        with _quiet_fd1():
+        with quiet_stdout():
             h = highspy.Highs()
         _BANNER_SHOWN = True
     else:

@@ -142,13 +142,20 @@ class SegmentModel:
 
     @cached_property
     def H0(self) -> np.ndarray:
-        """H(0): x(0) = [q0, c_0]."""
-        return self.H(np.array([0.0]))[0]
+        """H(0): x(0) = [q0, c_0] (closed form, so no rounding residue enters the LPs)."""
+        H = np.zeros((2, self.n))
+        H[0, 0] = 1.0
+        H[1, 1] = 1.0
+        return H
 
     @cached_property
     def HT(self) -> np.ndarray:
-        """H(T): x(T) = [q0 + T/(n-1) sum c_i, c_{n-2}]."""
-        return self.H(np.array([self.T]))[0]
+        """H(T): x(T) = [q0 + T/(n-1) sum c_i, c_{n-2}] (closed form)."""
+        H = np.zeros((2, self.n))
+        H[0, 0] = 1.0
+        H[0, 1:] = self.T / (self.n - 1)
+        H[1, -1] = 1.0
+        return H
 
     @cached_property
     def sample_q_rows(self) -> np.ndarray:

@@ -1,0 +1,216 @@
+"""Monolithic MILPs (paper eq. (7) with pi free): big-M and convex hull, in HiGHS and OR-Tools.
+
+The arrays come from the one builder (`paamp_bench.builder`); the backends
+only load them. The paper's problem has no fixed horizon, so each method
+solves l = 1, 2, ... up to `max_horizon` and reports the first feasible l:
+the minimal horizon on this library, proved by the infeasibility of every
+shorter one. t_solve is the solvers' time summed over the horizons tried
+(each horizon is also listed in per_horizon); t_build is the library compile
+(bounding boxes, per-row M) plus the model builds and loads. Every solver runs
+single-threaded so that the methods compete on equal terms.
+
+Methods:
+- bigm-highs, hull-highs: highspy (HiGHS MIP);
+- bigm-graph-highs, hull-graph-highs: the same with the mode-graph rows
+  z_{s+1,j} <= sum_{i in pred(j)} z_si;
+- bigm-scip, hull-scip: OR-Tools model_builder with its bundled SCIP;
+- bigm-ortools-highs: OR-Tools model_builder with its own bundled HiGHS.
+CP-SAT is not offered: it cannot take continuous variables.
+
+Options: max_horizon (12).
+"""
+
+from __future__ import annotations
+
+import time
+from abc import abstractmethod
+
+import highspy
+import numpy as np
+
+from paamp_bench.builder import FormulationBuilder, ModelArrays
+from paamp_bench.errors import InputError
+from paamp_bench.lp import highs_version, new_highs, pass_arrays, quiet_stdout
+
+from .base import Formulation, Problem, Stopwatch, register
+
+DEFAULTS = {"max_horizon": 12}
+
+
+def parse_options(options: dict, name: str) -> dict:
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise InputError(f"unknown {name} option(s) {sorted(unknown)}: valid are {sorted(DEFAULTS)}")
+    opts = dict(DEFAULTS, **options)
+    mh = opts["max_horizon"]
+    if isinstance(mh, bool) or not isinstance(mh, (int, float)) or int(mh) != mh or mh < 1:
+        raise InputError(f"max_horizon must be a positive integer, got {mh!r}")
+    opts["max_horizon"] = int(mh)
+    return opts
+
+
+class HorizonOutcome(dict):
+    """status in {feasible, infeasible, timeout, error}, t_solve_ms, nodes, x (solution), message."""
+
+
+class MilpFormulation(Formulation):
+    """Horizon sweep over a MILP backend; subclasses choose the form and the backend."""
+
+    form: str = "bigm"
+    graph_aware: bool = False
+
+    @abstractmethod
+    def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
+        """Solve one horizon's model within time_limit seconds."""
+
+    def solve(self, problem: Problem):
+        opts = parse_options(problem.options, self.name)
+        settings = dict(opts, time_limit=problem.time_limit, form=self.form, graph_aware=self.graph_aware)
+        compile_clock = Stopwatch()
+        builder = FormulationBuilder(problem.library)
+        builder.big_m  # bounding boxes and M: the library compile, timed as build
+        pred = problem.graph.predecessors if self.graph_aware else None
+        t_build = compile_clock.ms
+        per_horizon = []
+        total_solve = 0.0
+        deadline = time.perf_counter() + problem.time_limit
+        status, message, sol, size = "not_found", "", None, {}
+        for l in range(1, opts["max_horizon"] + 1):
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                status = "timeout"
+                message = f"time limit {problem.time_limit:g} s reached before horizon l = {l}"
+                break
+            bc = Stopwatch()
+            model = builder.milp(l, problem.x0, problem.xf, self.form, predecessors=pred)
+            build_ms = bc.ms
+            out = self.solve_arrays(model, remaining)
+            t_build += build_ms + out.get("load_ms", 0.0)
+            total_solve += out["t_solve_ms"]
+            size = model.shape
+            per_horizon.append({"l": l, "status": out["status"], "t_solve_ms": out["t_solve_ms"],
+                                "t_build_ms": build_ms + out.get("load_ms", 0.0), "nodes": out.get("nodes"),
+                                **model.shape})
+            if out["status"] == "feasible":
+                status, sol = "solved", (l, model, out["x"])
+                break
+            if out["status"] == "infeasible":
+                continue
+            status = "timeout" if out["status"] == "timeout" else "error"
+            proved = f"; infeasible proved for l <= {l - 1}" if l > 1 else ""
+            message = (f"horizon l = {l}: {out['status']}" + (f" ({out['message']})" if out.get("message") else "")
+                       + proved)
+            break
+        else:
+            status = "infeasible"
+            message = f"proved infeasible for every horizon l <= {opts['max_horizon']} on this library"
+        nodes = [h["nodes"] for h in per_horizon if h.get("nodes") is not None]
+        res = self.base_result(problem, status, settings, t_solve_ms=total_solve, t_build_ms=t_build,
+                               nodes=int(sum(nodes)) if nodes else None, message=message,
+                               per_horizon=per_horizon, model_size=size)
+        if status == "solved":
+            l, model, x = sol
+            z = x[model.z_cols]
+            res.sequence = [int(i) for i in z.argmax(axis=1)]
+            res.omegas = x[model.omega_cols].tolist()
+            res.l = l
+            res.lT = l * float(problem.library.system.T)
+            if np.any(np.abs(z.max(axis=1) - 1) > 1e-5):
+                res.message = "binary values not integral to 1e-5"
+        return res
+
+
+class HighsMilp(MilpFormulation):
+    solver = "highs"
+
+    def solver_version(self) -> str:
+        return highs_version()
+
+    def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
+        h = new_highs()
+        h.setOptionValue("time_limit", float(time_limit))
+        h.setOptionValue("mip_rel_gap", 0.0)
+        lc = Stopwatch()
+        pass_arrays(h, model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi, model.integrality)
+        load_ms = lc.ms
+        sc = Stopwatch()
+        h.run()
+        t = sc.ms
+        st = h.getModelStatus()
+        info = h.getInfo()
+        nodes = int(info.mip_node_count) if info.mip_node_count >= 0 else None
+        if st == highspy.HighsModelStatus.kOptimal:
+            return HorizonOutcome(status="feasible", t_solve_ms=t, nodes=nodes, load_ms=load_ms,
+                                  x=np.asarray(h.getSolution().col_value))
+        if st == highspy.HighsModelStatus.kInfeasible:
+            return HorizonOutcome(status="infeasible", t_solve_ms=t, nodes=nodes, load_ms=load_ms)
+        if st == highspy.HighsModelStatus.kTimeLimit:
+            if h.getInfo().primal_solution_status == 2:  # a feasible point is all a CSP needs
+                return HorizonOutcome(status="feasible", t_solve_ms=t, nodes=nodes, load_ms=load_ms,
+                                      x=np.asarray(h.getSolution().col_value))
+            return HorizonOutcome(status="timeout", t_solve_ms=t, nodes=nodes, load_ms=load_ms)
+        return HorizonOutcome(status="error", t_solve_ms=t, nodes=nodes, load_ms=load_ms,
+                              message=f"HiGHS status {h.modelStatusToString(st)}")
+
+
+class OrtoolsMilp(MilpFormulation):
+    backend = "scip"
+
+    def solver_version(self) -> str:
+        import ortools
+
+        return f"ortools {ortools.__version__} ({self.backend} bundled)"
+
+    def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
+        from ortools.linear_solver.python import model_builder as mb
+
+        lc = Stopwatch()
+        m = mb.Model()
+        inf = np.inf
+        row_lo = np.where(np.isfinite(model.row_lo), model.row_lo, -inf)
+        row_hi = np.where(np.isfinite(model.row_hi), model.row_hi, inf)
+        m.helper.fill_model_from_sparse_data(model.col_lo, model.col_hi, model.c, row_lo, row_hi, model.A)
+        for j in np.flatnonzero(model.integrality):
+            m.helper.set_var_integrality(int(j), True)
+        solver = mb.Solver(self.backend)
+        if not solver.solver_is_supported():
+            return HorizonOutcome(status="error", t_solve_ms=0.0, message=f"OR-Tools has no {self.backend}")
+        solver.set_time_limit_in_seconds(float(time_limit))
+        if self.backend == "scip":
+            solver.set_solver_specific_parameters("parallel/maxnthreads = 1\n")
+        elif self.backend == "highs":
+            solver.set_solver_specific_parameters("threads=1")
+        load_ms = lc.ms
+        sc = Stopwatch()
+        with quiet_stdout():  # OR-Tools' HiGHS prints its banner and warnings to stdout
+            status = solver.solve(m)
+        t = sc.ms
+        if status in (mb.SolveStatus.OPTIMAL, mb.SolveStatus.FEASIBLE):
+            x = np.asarray(solver.values(m.get_variables()).to_numpy(), dtype=float)
+            return HorizonOutcome(status="feasible", t_solve_ms=t, load_ms=load_ms, x=x)
+        if status == mb.SolveStatus.INFEASIBLE:
+            return HorizonOutcome(status="infeasible", t_solve_ms=t, load_ms=load_ms)
+        if status == mb.SolveStatus.NOT_SOLVED or t >= 0.98 * time_limit * 1e3:
+            return HorizonOutcome(status="timeout", t_solve_ms=t, load_ms=load_ms)
+        return HorizonOutcome(status="error", t_solve_ms=t, load_ms=load_ms,
+                              message=f"OR-Tools status {status.name}: {solver.status_string}")
+
+
+def _make(name: str, base: type, form: str, graph_aware: bool = False, backend: str | None = None,
+          description: str = "") -> type:
+    attrs = {"name": name, "form": form, "graph_aware": graph_aware, "description": description}
+    if backend is not None:
+        attrs["backend"] = backend
+        attrs["solver"] = f"ortools-{backend}"
+    cls = type(name.replace("-", "_").title().replace("_", ""), (base,), attrs)
+    return register(cls)
+
+
+_make("bigm-highs", HighsMilp, "bigm", description="big-M MILP, tight per-row M, horizon sweep (highspy)")
+_make("hull-highs", HighsMilp, "hull", description="convex-hull (perspective) MILP, horizon sweep (highspy)")
+_make("bigm-graph-highs", HighsMilp, "bigm", True, description="big-M + mode-graph transition rows (highspy)")
+_make("hull-graph-highs", HighsMilp, "hull", True, description="hull + mode-graph transition rows (highspy)")
+_make("bigm-scip", OrtoolsMilp, "bigm", backend="scip", description="big-M MILP via OR-Tools, bundled SCIP")
+_make("hull-scip", OrtoolsMilp, "hull", backend="scip", description="hull MILP via OR-Tools, bundled SCIP")
+_make("bigm-ortools-highs", OrtoolsMilp, "bigm", backend="highs",
+      description="big-M MILP via OR-Tools, its own bundled HiGHS")
