@@ -152,6 +152,13 @@ class SequenceThenSolve(Formulation):
                           "goals": int(len(goals))}
         res.settings["search_stats"] = stats
         if status == "solved":
+            # the single-LP reference of the same run: the found sequence's LP, median of 21 solves
+            times = []
+            for _ in range(21):
+                c = Stopwatch()
+                lp.solve(walk, x0, xf)
+                times.append(c.ms)
+            res.t_lp_ms = float(np.median(times))
             res.sequence = [int(i) for i in walk]
             res.omegas = omegas.tolist()
             res.l = len(walk)

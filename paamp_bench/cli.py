@@ -265,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _grid_args(s: argparse.ArgumentParser) -> None:
     s.add_argument("--quick", action="store_true", help="the small CI grid")
+    s.add_argument("--config", help="a JSON grid of the same shape as runner.PAPER_GRID")
     s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")])
     s.add_argument("--methods", type=lambda t: t.split(","))
     s.add_argument("--repeats", type=_positive_int("--repeats"))

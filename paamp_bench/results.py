@@ -48,6 +48,7 @@ class Result:
     solver_version: str = ""
     nodes: int | None = None
     lps: int | None = None
+    t_lp_ms: float | None = None
     message: str = ""
     verification: dict = field(default_factory=dict)
     per_horizon: list[dict] = field(default_factory=list)
@@ -105,6 +106,7 @@ class Result:
             "t_build_ms": self.t_build_ms,
             "nodes": self.nodes,
             "lps": self.lps,
+            "t_lp_ms": self.t_lp_ms,
             "sequence": " ".join(map(str, self.sequence)),
             "solver": self.solver,
             "solver_version": self.solver_version,
