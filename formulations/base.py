@@ -56,6 +56,7 @@ class Problem:
     max_candidates: int | None = None
     options: dict = field(default_factory=dict)
     graph_estimator: str = "box-mc"
+    graph_cache: bool = True
 
     def __post_init__(self) -> None:
         self.x0 = np.asarray(self.x0, dtype=float)
@@ -80,7 +81,7 @@ class Problem:
 
     @cached_property
     def graph(self) -> ModeGraph:
-        return mode_graph(self.library, self.graph_estimator)
+        return mode_graph(self.library, self.graph_estimator, cache=self.graph_cache)
 
 
 class Formulation(ABC):

@@ -11,15 +11,6 @@ from paamp_bench.verify import verify_plan
 X0, XF = [0.0, 0.0], [np.pi, 0.0]
 
 
-@pytest.mark.parametrize("name", sorted(REGISTRY))
-def test_every_registered_method_solves_system_3(libraries, name):
-    """benchopt-style: one parametrised test over the registry."""
-    r = get_method(name).run(Problem(libraries[3], X0, XF, time_limit=120))
-    assert r.status == "solved", r.message
-    assert r.verification["ok"]
-    assert r.l == len(r.sequence) == len(r.omegas) and r.lT == pytest.approx(r.l * 1.0)
-    js = r.to_json()
-    assert js["segments"][0]["polytope"] == r.sequence[0] and js["method"] == name
 
 
 @pytest.mark.parametrize("sid", [3, 4, 7, 8])

@@ -1,0 +1,131 @@
+"""The readable reference: the same problem as a Pyomo GDP model (one Disjunct per (segment, polytope)).
+
+    find omega_1..omega_l
+    s.t.  OR_i [ A_i omega_s <= b_i ]               for every segment s  (Disjunction)
+          H(0) omega_1 = x0,  H(T) omega_l = xf,  H(T) omega_s = H(0) omega_{s+1}
+
+transformed by Pyomo's gdp.bigm or gdp.hull and solved by HiGHS through
+Pyomo's appsi interface. It is slow to build (seconds at m = 100) and is
+here to cross-check the direct sparse builder, not to compete: the tests
+assert that both agree on feasibility and on the minimal horizon. gdp.mbigm
+is deliberately not offered (it gave wrong answers here).
+
+Methods: gdp-bigm-highs, gdp-hull-highs. Options: max_horizon (12).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from paamp_bench.library import PolytopeLibrary
+
+from .base import Stopwatch, register
+from .milp import HorizonOutcome, MilpFormulation
+
+
+def gdp_model(library: PolytopeLibrary, l: int, x0, xf):
+    """The Pyomo GDP model of horizon l (before transformation)."""
+    import pyomo.environ as pyo
+    from pyomo.gdp import Disjunct, Disjunction
+
+    system = library.system
+    seg = system.segment
+    n, m = library.n, library.m
+    model = pyo.ConcreteModel()
+    model.S = pyo.RangeSet(0, l - 1)
+    model.N = pyo.RangeSet(0, n - 1)
+    lo, hi = system.box_lower, system.box_upper
+    model.w = pyo.Var(model.S, model.N, bounds=lambda _m, s, j: (float(lo[j]), float(hi[j])))
+
+    def in_polytope(d, s, i):
+        A, b = library.polytope(i)
+        d.rows = pyo.ConstraintList()
+        for a, bb in zip(A, b):
+            d.rows.add(sum(float(a[j]) * d.model().w[s, j] for j in range(n) if a[j] != 0.0) <= float(bb))
+
+    model.use = Disjunct(model.S, pyo.RangeSet(0, m - 1), rule=in_polytope)
+    model.choose = Disjunction(model.S, rule=lambda mm, s: [mm.use[s, i] for i in range(m)])
+
+    def state(H, s):
+        return [sum(float(H[r, j]) * model.w[s, j] for j in range(n) if H[r, j] != 0.0) for r in range(2)]
+
+    model.link = pyo.ConstraintList()
+    for r, v in enumerate(state(seg.H0, 0)):
+        model.link.add(v == float(x0[r]))
+    for r, v in enumerate(state(seg.HT, l - 1)):
+        model.link.add(v == float(xf[r]))
+    for s in range(l - 1):
+        for a, b in zip(state(seg.HT, s), state(seg.H0, s + 1)):
+            model.link.add(a - b == 0)
+    model.obj = pyo.Objective(expr=0.0)
+    return model
+
+
+class GdpFormulation(MilpFormulation):
+    """Horizon sweep over Pyomo's transformed GDP; reuses the MILP sweep and result assembly."""
+
+    transformation = "gdp.bigm"
+    solver = "pyomo-appsi-highs"
+
+    def solver_version(self) -> str:
+        import pyomo
+
+        return f"pyomo {pyomo.__version__} + highspy"
+
+    def solve_arrays(self, model, time_limit):  # the sweep hands us the builder's arrays; we rebuild in Pyomo
+        import pyomo.environ as pyo
+
+        lib, l, x0, xf = self._context(model)
+        bc = Stopwatch()
+        pm = gdp_model(lib, l, x0, xf)
+        pyo.TransformationFactory(self.transformation).apply_to(pm)
+        load_ms = bc.ms
+        from pyomo.contrib.appsi.solvers import Highs
+
+        opt = Highs()
+        opt.config.time_limit = float(time_limit)
+        opt.config.load_solution = False
+        opt.highs_options = {"threads": 1}
+        sc = Stopwatch()
+        res = opt.solve(pm)
+        t = sc.ms
+        tc = str(res.termination_condition)
+        if "optimal" in tc.lower():
+            res.solution_loader.load_vars()
+            x = np.zeros(model.A.shape[1])
+            W = np.array([[pyo.value(pm.w[s, j]) for j in range(lib.n)] for s in range(l)])
+            x[model.omega_cols] = W
+            for s in range(l):
+                for i in range(lib.m):
+                    ind = pm.use[s, i].binary_indicator_var
+                    x[model.z_cols[s, i]] = pyo.value(ind) if ind.value is not None else 0.0
+            return HorizonOutcome(status="feasible", t_solve_ms=t, load_ms=load_ms, x=x)
+        if "infeasible" in tc.lower():
+            return HorizonOutcome(status="infeasible", t_solve_ms=t, load_ms=load_ms)
+        if "limit" in tc.lower():
+            return HorizonOutcome(status="timeout", t_solve_ms=t, load_ms=load_ms)
+        return HorizonOutcome(status="error", t_solve_ms=t, load_ms=load_ms, message=f"Pyomo: {tc}")
+
+    def solve(self, problem):
+        self._problem = problem
+        return super().solve(problem)
+
+    def _context(self, model):
+        p = self._problem
+        return p.library, int(model.info["l"]), p.x0, p.xf
+
+
+@register
+class GdpBigM(GdpFormulation):
+    name = "gdp-bigm-highs"
+    description = "reference: Pyomo GDP + gdp.bigm, HiGHS via appsi (slow to build)"
+    form = "bigm"
+    transformation = "gdp.bigm"
+
+
+@register
+class GdpHull(GdpFormulation):
+    name = "gdp-hull-highs"
+    description = "reference: Pyomo GDP + gdp.hull, HiGHS via appsi (slow to build)"
+    form = "hull"
+    transformation = "gdp.hull"

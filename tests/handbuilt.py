@@ -1,0 +1,47 @@
+"""Small hand-built libraries whose answers are known (n = 3, T = 1, torque limit out of the way).
+
+With omega = [q0, c0, c1]: x(0) = [q0, c0] and x(T) = [q0 + (c0 + c1)/2, c1]. Each polytope is a box.
+"""
+
+import numpy as np
+
+from paamp_bench.library import PolytopeLibrary
+from paamp_bench.systems import System
+
+SYSTEM = System(0, 3, 1.0, 1e6)
+
+
+def box_library(boxes, system=SYSTEM) -> PolytopeLibrary:
+    A, b, starts = [], [], [0]
+    n = system.n
+    for lo, hi in boxes:
+        A += [np.eye(n), -np.eye(n)]
+        b += [np.asarray(hi, float), -np.asarray(lo, float)]
+        starts.append(starts[-1] + 2 * n)
+    lib = PolytopeLibrary(system, np.vstack(A), np.concatenate(b), np.array(starts, dtype=np.int64),
+                          {"method": "hand-built"})
+    return lib
+
+
+# P0 takes x0 = [0, 0] to about [0.5, 1]; P1 takes [0.5, 1] to about [1, 0].
+START = ([-0.1, -0.1, 0.9], [0.1, 0.1, 1.1])
+GOAL = ([0.4, 0.9, -0.1], [0.6, 1.1, 0.1])
+# LOOP adds about 1 rad at qd = 1, and can follow itself; GOAL3 ends near [3, 0].
+LOOP = ([0.4, 0.9, 0.9], [2.6, 1.1, 1.1])
+GOAL3 = ([2.4, 0.9, -0.1], [2.6, 1.1, 0.1])
+DECOY = ([-3.0, -3.0, -3.0], [-2.0, -2.0, -2.0])
+
+
+def two_step():
+    """Feasible at l = 2 only: START then GOAL reach xf = [1, 0]."""
+    return box_library([DECOY, START, GOAL]), [0.0, 0.0], [1.0, 0.0]
+
+
+def loop_needed():
+    """The only plans repeat LOOP: START, LOOP, LOOP, GOAL3 (l = 4) reaches [3, 0]."""
+    return box_library([START, LOOP, GOAL3, DECOY]), [0.0, 0.0], [3.0, 0.0]
+
+
+def unreachable():
+    """xf = [3, -2] is in no X_f: infeasible at every horizon."""
+    return box_library([START, GOAL, LOOP]), [0.0, 0.0], [3.0, -2.0]
