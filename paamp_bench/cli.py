@@ -187,7 +187,7 @@ def cmd_run_all(args) -> int:
 def cmd_report(args) -> int:
     from .report import write_report
 
-    path = write_report(Path(args.results), Path(args.out) if args.out else None)
+    path = write_report(Path(args.results), Path(args.out) if args.out else None, args.code_version)
     print(f"report written to {path}")
     return 0
 
@@ -252,6 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("report", help="write results/REPORT.md and plots from results/runs.csv")
     s.add_argument("--results", default="results/runs.csv")
     s.add_argument("--out")
+    s.add_argument("--code-version", default="current",
+                   help="current (default), latest, or a code-version hash: rows of other versions are ignored")
     s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("regress", help="rerun the quick grid and compare with a baseline")
@@ -271,7 +273,8 @@ def _grid_args(s: argparse.ArgumentParser) -> None:
     s.add_argument("--repeats", type=_positive_int("--repeats"))
     s.add_argument("--time-limit", type=_finite_float("--time-limit"))
     s.add_argument("--results", default="results/runs.csv")
-    s.add_argument("--workers", type=_positive_int("--workers"), default=1)
+    s.add_argument("--workers", type=_positive_int("--workers"), default=2,
+                   help="cells run at once, one per core (default 2: this machine's cores)")
     s.add_argument("--scheduler", help="Dask scheduler address (optional dependency)")
     s.add_argument("--no-report", action="store_true")
 

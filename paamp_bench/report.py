@@ -58,7 +58,14 @@ def _cells(df: pd.DataFrame) -> pd.DataFrame:
     out["time_limit"] = out["settings"].map(lambda s: _opt(s, "time_limit", np.nan))
     for key in ("lmax", "precondition"):
         out[key] = out["settings"].map(lambda s, k=key: _opt(s, k))
-    return out.reset_index()
+    out = out.reset_index()
+    out["decomposition"] = np.where(out["cell_id"].str.contains("certified-band"), "certified-band", "paper")
+    rules = ("graph", "distance", "prefix", "relax")
+    out["bnb_variant"] = out.apply(
+        lambda r: ",".join(f"{k}={'on' if _opt(r.settings, k) else 'off'}" for k in rules
+                           if r.method == "bnb" and _opt(r.settings, k) is not None
+                           and _opt(r.settings, k) != {"relax": False}.get(k, True)) or "default", axis=1)
+    return out
 
 
 def _fmt(x, digits=3):
@@ -86,6 +93,7 @@ def table_systems() -> pd.DataFrame:
 
 
 def table_ii(cells: pd.DataFrame) -> pd.DataFrame:
+    cells = cells[cells.decomposition == "paper"]
     sts = cells[(cells.method == "sts") & (cells.precondition != True) & cells.lmax.isin([9, 9.0, 300, 300.0])]  # noqa: E712
     rows = []
     for _, r in sts.sort_values(["system", "lmax"]).iterrows():
@@ -99,6 +107,7 @@ def table_ii(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def table_iii(cells: pd.DataFrame) -> pd.DataFrame:
+    cells = cells[cells.decomposition == "paper"]
     sts = cells[(cells.method == "sts") & (cells.precondition != True) & cells.lmax.isin([1, 9])  # noqa: E712
                 & cells.system.isin([1, 3, 5])]
     rows = []
@@ -111,6 +120,7 @@ def table_iii(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def table_precondition(cells: pd.DataFrame) -> pd.DataFrame:
+    cells = cells[cells.decomposition == "paper"]
     sts = cells[(cells.method == "sts") & cells.lmax.isin([9, 300])]
     rows = []
     for (sid, lmax), grp in sts.groupby(["system", "lmax"]):
@@ -134,7 +144,9 @@ def method_label(r) -> str:
 
 
 def formulation_cells(cells: pd.DataFrame) -> pd.DataFrame:
-    keep = cells[(cells.method != "sts") | ((cells.precondition != True) & (cells.lmax == 9))].copy()  # noqa: E712
+    """The paper library, sts in the paper's configuration (l_max 9), bnb with its default rules."""
+    paper = cells[(cells.decomposition == "paper") & (cells.bnb_variant == "default")]
+    keep = paper[(paper.method != "sts") | ((paper.precondition != True) & (paper.lmax == 9))].copy()  # noqa: E712
     keep["label"] = keep.apply(method_label, axis=1)
     return keep
 
@@ -148,7 +160,7 @@ def table_formulations(cells: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]
         rows.append({"W #": int(r.system), "method": r.label, "status": r.status, "l": _fmt(r.l, 0),
                      "lT (s)": _fmt(r.lT, 1), "t_solve (ms)": _fmt(r.t_solve_ms, 1),
                      "per horizon (ms)": r.per_horizon_ms if r.method != "sts" else "",
-                     "nodes": _fmt(r.nodes, 0), "rows x cols (binaries)":
+                     "nodes": _fmt(r.nodes, 0), "LPs": _fmt(r.lps, 0), "rows x cols (binaries)":
                          f"{_fmt(r.rows, 0)} x {_fmt(r.cols, 0)} ({_fmt(r.binaries, 0)})" if
                          pd.notna(r.binaries) and r.binaries != "" else "",
                      "build (ms)": _fmt(r.t_build_ms, 1)})
@@ -181,6 +193,35 @@ def table_horizons(cells: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def table_decompositions(cells: pd.DataFrame) -> pd.DataFrame:
+    """The same queries on the two decompositions: sts (l_max 9) and bnb's proved minimal horizon."""
+    rows = []
+    sel = cells[((cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True))  # noqa: E712
+                | ((cells.method == "bnb") & (cells.bnb_variant == "default"))]
+    for (sid, dec), grp in sel.groupby(["system", "decomposition"]):
+        row = {"W #": int(sid), "decomposition": dec}
+        for _, r in grp.iterrows():
+            tag = "sts" if r.method == "sts" else "bnb"
+            row[f"{tag} status"] = r.status
+            row[f"{tag} l"] = _fmt(r.l, 0)
+            row[f"{tag} t_solve (ms)"] = _fmt(r.t_solve_ms, 1)
+            if tag == "sts":
+                row["sts k"] = _fmt(r.k, 0)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
+    sel = cells[(cells.method == "bnb") & (cells.decomposition == "paper")]
+    sel = sel[sel.system.isin(sel[sel.bnb_variant != "default"].system.unique())]
+    rows = []
+    for _, r in sel.sort_values(["system", "bnb_variant"]).iterrows():
+        rows.append({"W #": int(r.system), "rules changed": r.bnb_variant, "status": r.status,
+                     "l": _fmt(r.l, 0), "t_solve (ms)": _fmt(r.t_solve_ms, 1), "nodes": _fmt(r.nodes, 0),
+                     "LPs": _fmt(r.lps, 0)})
+    return pd.DataFrame(rows)
+
+
 def table_library_stats() -> pd.DataFrame:
     from .library import default_library_path, library_stats, load_library
 
@@ -210,7 +251,8 @@ def plot_trajectories(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)]  # noqa: E712
+    sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)  # noqa: E712
+                & (cells.decomposition == "paper")]
     for _, r in sts.sort_values("system").iterrows():
         sol = _solution(r.solution_file)
         if sol is None:
@@ -263,7 +305,8 @@ def plot_phase(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
     from .library import default_library_path, load_library
 
     paths = []
-    sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)]  # noqa: E712
+    sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)  # noqa: E712
+                & (cells.decomposition == "paper")]
     for _, r in sts.sort_values("system").iterrows():
         sol = _solution(r.solution_file)
         if sol is None:
@@ -329,14 +372,22 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     return p
 
 
-def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = None) -> Path:
-    """Write REPORT.md and the plots next to it; returns the report's path."""
+def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = None,
+                 version: str = "current") -> Path:
+    """Write REPORT.md and the plots next to it; returns the report's path.
+
+    version: "current" (rows of this code version), "latest" (the newest version in the file) or a hash.
+    """
     out = out or results_path.parent / "REPORT.md"
     plots = out.parent / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    df = results_frame(results_path)
+    df = results_frame(results_path, current_only=False)
+    if version == "current":
+        version = code_version()
+    elif version == "latest" and len(df):
+        version = str(df.sort_values("timestamp")["code_version"].iloc[-1])
+    df = df[df["code_version"].astype(str) == version] if len(df) else df
     cells = _cells(df)
-    version = code_version()
     parts = [f"# paamp-bench report\n",
              f"Generated by `python -m paamp_bench report` from `{results_path.name}`: "
              f"{len(df)} rows of code version `{version}`"
@@ -360,6 +411,13 @@ def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = N
                   _md(summary), "", _md(detail), ""]
         parts += ["## Horizons: proved minimal l (MILPs, bnb) against the l sts found\n",
                   _md(table_horizons(cells)), ""]
+        parts += ["## Branch-and-bound: what each rule earns\n",
+                  "Each row switches rules off (or the hull relaxation on) against the default "
+                  "(graph, distance, prefix on; relax off).\n", _md(table_bnb_rules(cells)), ""]
+        parts += ["## The two decompositions on the same queries\n",
+                  "`paper`: the IRIS-NP sphere variant, certified by band cuts; `certified-band`: built "
+                  "certified from the linear torque bounds around each seed.\n",
+                  _md(table_decompositions(cells)), ""]
         tr = plot_trajectories(cells, plots)
         ph = plot_phase(cells, plots)
         pp = plot_performance_profile(cells, plots)

@@ -44,6 +44,7 @@ RESULTS = ROOT / "results"
 
 ALL = sorted(SYSTEMS)
 MILP_LIMIT = 60.0
+CERTIFIED_BAND = "results/libraries/system-{system}-certified-band.npz"
 PAPER_GRID = {
     "description": "reproduces the paper's Tables II/III and compares every formulation on the same libraries",
     "repeats": {"sts": 5, "bnb": 3, "*": 1},
@@ -61,6 +62,14 @@ PAPER_GRID = {
         {"method": "bigm-graph-highs", "systems": ALL, "options": {}},
         {"method": "bigm-scip", "systems": ALL, "options": {}},
         {"method": "hull-scip", "systems": ALL, "options": {}},
+        # the second decomposition on the same queries
+        {"method": "sts", "systems": ALL, "options": {"lmax": 9}, "library": CERTIFIED_BAND},
+        {"method": "bnb", "systems": ALL, "options": {}, "library": CERTIFIED_BAND},
+        # which branch-and-bound rule earns its speed
+        {"method": "bnb", "systems": [3, 4, 7, 8], "options": {"relax": True}, "repeats": 1, "time_limit": 60.0},
+        {"method": "bnb", "systems": [3, 4, 7, 8], "options": {"prefix": False}, "repeats": 1, "time_limit": 60.0},
+        {"method": "bnb", "systems": [3, 4, 7, 8], "options": {"distance": False}, "repeats": 1, "time_limit": 60.0},
+        {"method": "bnb", "systems": [3, 4, 7, 8], "options": {"graph": False, "distance": False}, "repeats": 1, "time_limit": 60.0},
     ],
 }
 QUICK_GRID = {
@@ -135,14 +144,16 @@ def expand(grid: dict, systems: list[int] | None = None, methods: list[str] | No
         if methods and method not in methods:
             continue
         opts = json.dumps(entry.get("options", {}), sort_keys=True)
-        reps = repeats or int(per_method(grid.get("repeats", {}), method, 1))
-        limit = time_limit or float(per_method(grid.get("time_limit", {}), method, MILP_LIMIT))
+        reps = repeats or int(entry.get("repeats", per_method(grid.get("repeats", {}), method, 1)))
+        limit = time_limit or float(entry.get("time_limit", per_method(grid.get("time_limit", {}), method,
+                                                                         MILP_LIMIT)))
         warm = int(per_method(grid.get("warmup", {}), method, 0))
         for sid in entry.get("systems", ALL):
             if systems and sid not in systems:
                 continue
+            library = entry.get("library", "").format(system=sid)
             for r in range(reps):
-                cells.append(Cell(int(sid), method, opts, r, limit, entry.get("library", ""), warm))
+                cells.append(Cell(int(sid), method, opts, r, limit, library, warm))
     return cells
 
 
@@ -231,12 +242,17 @@ def run_cell(cell: Cell, solutions_dir: Path | None = None) -> dict:
     from .library import default_library_path, load_library
 
     t0 = time.perf_counter()
-    lib_path = Path(cell.library) if cell.library else default_library_path(cell.system)
+    lib_path = (Path(cell.library) if Path(cell.library).is_absolute() else ROOT / cell.library) \
+        if cell.library else default_library_path(cell.system)
     lib = load_library(lib_path, cell.system)
     problem = Problem(lib, X0_DEFAULT, XF_DEFAULT, time_limit=cell.time_limit, options=cell.options)
     method = get_method(cell.method)
-    for _ in range(cell.warmup):  # untimed: loads caches and code paths, as a long-running planner would have
-        method.solve(problem)
+    if cell.warmup:
+        # untimed: loads caches and code paths, as a long-running planner would have; capped at 1 s
+        # because a cold start costs well under a millisecond and cannot matter to slower solves
+        warm = Problem(lib, X0_DEFAULT, XF_DEFAULT, time_limit=min(cell.time_limit, 1.0), options=cell.options)
+        for _ in range(cell.warmup):
+            method.solve(warm)
     result = method.run(problem)
     row = result.row()
     if solutions_dir is not None and cell.repeat == 0 and result.sequence:
