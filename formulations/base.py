@@ -96,6 +96,11 @@ class Formulation(ABC):
         """Solve without verification (run() verifies)."""
 
     def solver_version(self) -> str:
+        """The solver's version string (highspy's for solver "highs"); overridden by other backends."""
+        if self.solver == "highs":
+            from paamp_bench.lp import highs_version
+
+            return highs_version()
         return ""
 
     def base_result(self, problem: Problem, status: str, settings: dict, **kw) -> Result:

@@ -44,7 +44,7 @@ import numpy as np
 
 from paamp_bench.builder import FormulationBuilder
 from paamp_bench.errors import InputError
-from paamp_bench.lp import highs_version, new_highs, pass_arrays
+from paamp_bench.lp import new_highs, pass_arrays
 
 from .base import Formulation, Problem, Stopwatch, register
 from .sts import SequenceLP
@@ -111,9 +111,6 @@ class BranchAndBound(Formulation):
     name = "bnb"
     description = "branch-and-bound on the disjunctions: prefix order, mode graph, hull LP warm starts (highspy)"
     solver = "highs"
-
-    def solver_version(self) -> str:
-        return highs_version()
 
     def solve(self, problem: Problem):
         opts = parse_options(problem.options)

@@ -30,7 +30,7 @@ import numpy as np
 
 from paamp_bench.builder import FormulationBuilder, ModelArrays
 from paamp_bench.errors import InputError
-from paamp_bench.lp import highs_version, new_highs, pass_arrays, quiet_stdout
+from paamp_bench.lp import new_highs, pass_arrays, quiet_stdout
 
 from .base import Formulation, Problem, Stopwatch, register
 
@@ -122,9 +122,6 @@ class MilpFormulation(Formulation):
 
 class HighsMilp(MilpFormulation):
     solver = "highs"
-
-    def solver_version(self) -> str:
-        return highs_version()
 
     def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
         h = new_highs()

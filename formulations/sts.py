@@ -24,7 +24,7 @@ import numpy as np
 from paamp_bench.builder import FormulationBuilder
 from paamp_bench.errors import InputError
 from paamp_bench.graph import WalkSearch
-from paamp_bench.lp import highs_version, new_highs, pass_arrays
+from paamp_bench.lp import new_highs, pass_arrays
 
 from .base import Formulation, Problem, Stopwatch, register
 
@@ -88,9 +88,6 @@ class SequenceThenSolve(Formulation):
     name = "sts"
     description = "paper Algorithm 1: volume-heuristic k-shortest walks + fixed-sequence LP (highspy)"
     solver = "highs"
-
-    def solver_version(self) -> str:
-        return highs_version()
 
     def solve(self, problem: Problem) -> "Result":  # noqa: F821
         opts = parse_options(problem.options)

@@ -244,6 +244,16 @@ def _solution(path_text) -> dict | None:
         return None
 
 
+def _paper_solutions(cells: pd.DataFrame):
+    """(system, solution JSON) of sts in the paper's configuration on the paper library, by system."""
+    sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)  # noqa: E712
+                & (cells.decomposition == "paper")]
+    for _, r in sts.sort_values("system").iterrows():
+        sol = _solution(r.solution_file)
+        if sol is not None:
+            yield SYSTEMS[int(r.system)], sol
+
+
 def plot_trajectories(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
     import matplotlib
 
@@ -251,13 +261,7 @@ def plot_trajectories(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     paths = []
-    sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)  # noqa: E712
-                & (cells.decomposition == "paper")]
-    for _, r in sts.sort_values("system").iterrows():
-        sol = _solution(r.solution_file)
-        if sol is None:
-            continue
-        s = SYSTEMS[int(r.system)]
+    for s, sol in _paper_solutions(cells):
         seg = s.segment
         W = np.array([g["omega"] for g in sol["segments"]])
         t = np.linspace(0, s.T, 60)
@@ -305,13 +309,7 @@ def plot_phase(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
     from .library import default_library_path, load_library
 
     paths = []
-    sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)  # noqa: E712
-                & (cells.decomposition == "paper")]
-    for _, r in sts.sort_values("system").iterrows():
-        sol = _solution(r.solution_file)
-        if sol is None:
-            continue
-        s = SYSTEMS[int(r.system)]
+    for s, sol in _paper_solutions(cells):
         lib = load_library(default_library_path(s.id), s.id)
         g = mode_graph(lib)
         fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -373,11 +371,18 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
 
 
 def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = None,
-                 version: str = "current") -> Path:
+                 version: str = "current", update_readme: bool | None = None) -> Path:
     """Write REPORT.md and the plots next to it; returns the report's path.
 
     version: "current" (rows of this code version), "latest" (the newest version in the file) or a hash.
+    update_readme: rewrite README.md's marked results section (default: only for results/runs.csv).
     """
+    if update_readme is None:
+        update_readme = results_path.resolve() == (RESULTS / "runs.csv").resolve()
+    from .errors import InputError
+
+    if not results_path.is_file():
+        raise InputError(f"{results_path}: results file not found (run `python -m paamp_bench run-all` first)")
     out = out or results_path.parent / "REPORT.md"
     plots = out.parent / "plots"
     plots.mkdir(parents=True, exist_ok=True)
@@ -437,4 +442,46 @@ def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = N
     from .runner import _atomic_write
 
     _atomic_write(out, "\n".join(parts) + "\n")
+    if update_readme and not cells.empty:
+        _update_readme(cells, version, df, out)
     return out
+
+
+README_START = "<!-- results:start (written by python -m paamp_bench report; do not edit by hand) -->"
+README_END = "<!-- results:end -->"
+
+
+def _update_readme(cells: pd.DataFrame, version: str, df: pd.DataFrame, report_path: Path) -> None:
+    """Replace the marked results section of README.md with the main tables of this report."""
+    from .runner import ROOT, _atomic_write
+
+    readme = ROOT / "README.md"
+    if not readme.is_file():
+        return
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        return
+    _, summary = table_formulations(cells)
+    rel = report_path.relative_to(ROOT) if report_path.is_relative_to(ROOT) else report_path
+    plots = f"{Path(rel).parent}/plots"
+    body = [README_START, "",
+            f"_Code version `{version}`, git {df['git_sha'].iloc[0]}, {df['machine'].iloc[0]}, "
+            f"{df['timestamp'].min()} to {df['timestamp'].max()}. Full tables: [{rel}]({rel})._", "",
+            "**Table II: sequence-then-solve, ours beside the paper's** (median of 5 runs; `1 LP` is the found "
+            "sequence's LP alone, timed in the same run)", "", _md(table_ii(cells)), "",
+            "**Table III: the heuristic's effect** (l_max 1 vs 9)", "", _md(table_iii(cells)), "",
+            "**The runtime pre-condition** (off in the paper's configuration)", "", _md(table_precondition(cells)),
+            "", f"**Formulations on the same libraries** (shifted geometric mean, shift {SHIFT_MS:g} ms, "
+            "unsolved cells at their time limit)", "", _md(summary), "",
+            "**Minimal horizons**: MILPs and bnb prove l; sts reports the l it found", "",
+            _md(table_horizons(cells)), "", "**Branch-and-bound rules**", "", _md(table_bnb_rules(cells)), "",
+            "**The two decompositions**", "", _md(table_decompositions(cells)), "",
+            f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
+            + ", ".join(f"[{k}]({plots}/trajectory-system-{k}.png)" for k in SYSTEMS)
+            + "; phase portraits " + ", ".join(f"[{k}]({plots}/phase-system-{k}.png)" for k in SYSTEMS) + ".",
+            "", f"![performance profile]({plots}/performance-profile.png)", "",
+            f"![system 1 swing-up]({plots}/trajectory-system-1.png) ![system 1 phase]({plots}/phase-system-1.png)",
+            "", README_END]
+    start = text.index(README_START)
+    end = text.index(README_END) + len(README_END)
+    _atomic_write(readme, text[:start] + "\n".join(body) + text[end:])
