@@ -326,7 +326,7 @@ def plot_phase(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
         ax.plot(*XF_DEFAULT, "*", c="r", ms=11, label="xf")
         ax.set_xlabel("q (rad)")
         ax.set_ylabel("qd (rad/s)")
-        ax.set_title(f"System {s.id}: X_0 (blue) and X_f (orange) of {lib.m} polytopes, and the plan")
+        ax.set_title(f"System {s.id}: X_0 (blue), X_f (orange) of {lib.m} polytopes; plan", fontsize=10)
         ax.autoscale_view()
         ax.legend(loc="lower right", fontsize=8)
         fig.tight_layout()
@@ -362,7 +362,7 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     ax.set_ylabel("fraction of systems solved")
     ax.set_ylim(0, 1.02)
     ax.legend(fontsize=7, loc="lower right")
-    ax.set_title("Performance profile (Dolan-More), all eight systems")
+    ax.set_title(f"Performance profile (Dolan-More), {len(t)} systems, paper libraries", fontsize=10)
     fig.tight_layout()
     p = out_dir / "performance-profile.png"
     fig.savefig(p, dpi=90)
