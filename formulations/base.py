@@ -95,6 +95,19 @@ class Formulation(ABC):
     def solve(self, problem: Problem) -> Result:
         """Solve without verification (run() verifies)."""
 
+    def compiled(self, library: PolytopeLibrary):
+        """The library compiled by the shared builder, kept per library hash on this method object.
+
+        A planner answers many queries on one library; compiling it (per-polytope CSR blocks,
+        bounding boxes, big-M values) is build time, paid once, not per query.
+        """
+        from paamp_bench.builder import FormulationBuilder
+
+        cache = self.__dict__.setdefault("_compiled", {})
+        if library.sha256 not in cache or cache[library.sha256][0] is not library:
+            cache[library.sha256] = (library, FormulationBuilder(library))
+        return cache[library.sha256][1]
+
     def solver_version(self) -> str:
         """The solver's version string (highspy's for solver "highs"); overridden by other backends."""
         if self.solver == "highs":

@@ -118,7 +118,7 @@ class BranchAndBound(Formulation):
         build = Stopwatch()
         lib = problem.library
         m = lib.m
-        builder = FormulationBuilder(lib)
+        builder = self.compiled(lib)
         builder.big_m  # bounding boxes, as for the MILPs: the library compile
         if opts["graph"]:
             g = problem.graph

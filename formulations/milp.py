@@ -67,7 +67,7 @@ class MilpFormulation(Formulation):
         opts = parse_options(problem.options, self.name)
         settings = dict(opts, time_limit=problem.time_limit, form=self.form, graph_aware=self.graph_aware)
         compile_clock = Stopwatch()
-        builder = FormulationBuilder(problem.library)
+        builder = self.compiled(problem.library)
         builder.big_m  # bounding boxes and M: the library compile, timed as build
         pred = problem.graph.predecessors if self.graph_aware else None
         t_build = compile_clock.ms

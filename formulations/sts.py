@@ -94,7 +94,14 @@ class SequenceThenSolve(Formulation):
         settings = dict(opts, max_candidates=problem.max_candidates, time_limit=problem.time_limit)
         build = Stopwatch()
         graph = problem.graph
-        builder = FormulationBuilder(problem.library)
+        builder = self.compiled(problem.library)
+        # one reused Highs object per (library, presolve setting): created once, like the compile
+        lps = self.__dict__.setdefault("_lps", {})
+        key = (problem.library.sha256, opts["presolve"])
+        if key not in lps or lps[key].builder is not builder:
+            lps[key] = SequenceLP(builder, opts["presolve"])
+        lp = lps[key]
+        lp_count0 = lp.count
         t_build = build.ms
         x0, xf = problem.x0, problem.xf
 
@@ -113,7 +120,6 @@ class SequenceThenSolve(Formulation):
         succ: list[list[tuple[int, float]]] = [[] for _ in range(graph.m)]
         for (i, j), c in zip(edges, costs):
             succ[i].append((int(j), float(c)))
-        lp = SequenceLP(builder, opts["presolve"])
         pre = None
         if opts["precondition"]:
             def pre(prefix: list[int]) -> bool:
@@ -142,9 +148,10 @@ class SequenceThenSolve(Formulation):
             message = (f"every walk of at most {opts['max_segments']} segments in G_full was tested "
                        f"({k} candidates{'; edges below mu pruned' if opts['prune'] else ''}): none admissible")
         t_solve = clock.ms
-        stats = dict(search.stats, lps=lp.count, **{f"cost_{k_}": v for k_, v in fit.items()})
+        n_lps = lp.count - lp_count0
+        stats = dict(search.stats, lps=n_lps, **{f"cost_{k_}": v for k_, v in fit.items()})
         res = self.base_result(problem, status, settings, k=k, t_solve_ms=t_solve, t_init_ms=t_init,
-                               t_build_ms=t_build, lps=lp.count, message=message)
+                               t_build_ms=t_build, lps=n_lps, message=message)
         res.model_size = {"edges_kept": fit["kept"], "edges_total": fit["total"], "starts": int(len(starts)),
                           "goals": int(len(goals))}
         res.settings["search_stats"] = stats

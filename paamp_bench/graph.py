@@ -191,7 +191,7 @@ class ModeGraph:
             vol = np.log(np.maximum(self.volumes, 1e-300))
         else:
             raise ValueError(f"unknown volume scale {scale!r}: raw, root or log")
-        mu, sigma = float(vol.mean()), float(vol.std())
+        mu, sigma = (float(vol.mean()), float(vol.std())) if len(vol) else (0.0, 0.0)
         top = mu + k_max * sigma
         frac = np.clip((vol - mu) / (top - mu), 0.0, 1.0) if top > mu else np.ones_like(vol)
         cost = l_max + (l_min - l_max) * frac
