@@ -416,11 +416,11 @@ def run_grid(cells: list[Cell], results_path: Path, workers: int = 1, progress: 
             from dask.distributed import Client, as_completed
         except ImportError:
             raise InputError("--scheduler needs dask.distributed: pip install 'paamp-bench[dask]'") from None
-        client = Client(scheduler)
-        futures = {client.submit(_run_isolated, c, str(solutions_dir), pure=False): c for c in todo}
-        for fut in as_completed(futures):
-            record(futures[fut], fut.result())
-            next(it, None)
+        with Client(scheduler) as client:
+            futures = {client.submit(_run_isolated, c, str(solutions_dir), pure=False): c for c in todo}
+            for fut in as_completed(futures):
+                record(futures[fut], fut.result())
+                next(it, None)
         return counts
     running: list[CellProcess] = []
     queue = list(todo)
@@ -438,7 +438,17 @@ def run_grid(cells: list[Cell], results_path: Path, workers: int = 1, progress: 
 
 
 def _run_isolated(cell: Cell, solutions_dir: str) -> dict:
-    """For Dask workers: the same forked child with its hard limit, run inside the worker."""
+    """For Dask workers: the same forked child with its hard limit, run inside the worker.
+
+    A daemonic worker process may not fork children; there the cell runs in the worker
+    itself (the worker is then the isolation, and the hard limit is the solver's own).
+    Start workers with the config distributed.worker.daemon = False to keep the hard limit.
+    """
+    if mp.current_process().daemon:
+        try:
+            return run_cell(cell, Path(solutions_dir))
+        except Exception as exc:  # noqa: BLE001 - an error row, as for a forked child
+            return failure_row(cell, "error", f"{type(exc).__name__}: {exc}")
     cp = CellProcess(cell, Path(solutions_dir))
     while True:
         row = cp.poll()

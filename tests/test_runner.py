@@ -179,3 +179,20 @@ def test_results_of_another_code_version_are_kept_apart(tiny_run, tmp_path):
     counts = run_grid(expand(TINY), old, workers=1, progress=False)
     assert counts["ran"] == 6  # rerun for this version, old rows kept
     assert len(read_rows(old)) == 12
+
+
+@pytest.mark.parametrize("daemon", [False, True])
+def test_dask_executor_runs_the_same_cells(tmp_path, daemon):
+    """--scheduler: the grid through a local Dask cluster gives the same rows as the local executor."""
+    dask = pytest.importorskip("dask")
+    from distributed import LocalCluster
+
+    grid = {"repeats": {"*": 1}, "cells": [{"method": "sts", "systems": [3, 8], "options": {"lmax": 9}}]}
+    out = tmp_path / "runs.csv"
+    with dask.config.set({"distributed.worker.daemon": daemon}):
+        with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+            counts = run_grid(expand(grid), out, scheduler=cluster.scheduler_address, progress=False)
+    assert counts["ran"] == 2
+    rows = read_rows(out)
+    assert sorted((r["cell_id"], r["status"], r["k"], r["l"]) for r in rows) == \
+        [('s3/sts/{"lmax": 9}', "solved", "1", "4"), ('s8/sts/{"lmax": 9}', "solved", "3", "4")]
