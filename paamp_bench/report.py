@@ -244,6 +244,15 @@ def _solution(path_text) -> dict | None:
         return None
 
 
+def _save(fig, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def _paper_solutions(cells: pd.DataFrame):
     """(system, solution JSON) of sts in the paper's configuration on the paper library, by system."""
     sts = cells[(cells.method == "sts") & (cells.lmax == 9) & (cells.precondition != True)  # noqa: E712
@@ -290,11 +299,7 @@ def plot_trajectories(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
             for a in ax:
                 a.axvline(k * s.T, c="0.85", lw=0.6, zorder=0)
         fig.suptitle(f"System {s.id}: sts l_max=9 swing-up, l={len(W)}, lT={len(W) * s.T:g} s")
-        fig.tight_layout()
-        p = out_dir / f"trajectory-system-{s.id}.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(_save(fig, out_dir / f"trajectory-system-{s.id}.png"))
     return paths
 
 
@@ -329,11 +334,7 @@ def plot_phase(cells: pd.DataFrame, out_dir: Path) -> list[Path]:
         ax.set_title(f"System {s.id}: X_0 (blue), X_f (orange) of {lib.m} polytopes; plan", fontsize=10)
         ax.autoscale_view()
         ax.legend(loc="lower right", fontsize=8)
-        fig.tight_layout()
-        p = out_dir / f"phase-system-{s.id}.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(_save(fig, out_dir / f"phase-system-{s.id}.png"))
     return paths
 
 

@@ -196,3 +196,17 @@ def test_dask_executor_runs_the_same_cells(tmp_path, daemon):
     rows = read_rows(out)
     assert sorted((r["cell_id"], r["status"], r["k"], r["l"]) for r in rows) == \
         [('s3/sts/{"lmax": 9}', "solved", "1", "4"), ('s8/sts/{"lmax": 9}', "solved", "3", "4")]
+
+
+def test_report_tables_and_plots(tiny_run, tmp_path):
+    from paamp_bench.report import write_report
+
+    out = write_report(tiny_run, tmp_path / "REPORT.md", update_readme=False)
+    text = out.read_text()
+    for caption in ("Table I", "Table II", "Formulations on the same libraries", "Library statistics",
+                    "What a status means"):
+        assert caption in text
+    assert "| sts(lmax=9) " in text and "| bnb " in text
+    assert (tmp_path / "plots" / "trajectory-system-3.png").stat().st_size > 10_000
+    assert (tmp_path / "plots" / "phase-system-8.png").is_file()
+    assert (tmp_path / "plots" / "performance-profile.png").is_file()
