@@ -10,7 +10,7 @@ here to cross-check the direct sparse builder, not to compete: the tests
 assert that both agree on feasibility and on the minimal horizon. gdp.mbigm
 is deliberately not offered (it gave wrong answers here).
 
-Methods: gdp-bigm-highs, gdp-hull-highs. Options: max_horizon (12).
+Methods: gdp-bigm-highs, gdp-hull-highs. Options: max_horizon (12), objective (feasibility or effort).
 """
 
 from __future__ import annotations
@@ -23,8 +23,11 @@ from .base import Stopwatch, register
 from .milp import HorizonOutcome, MilpFormulation
 
 
-def gdp_model(library: PolytopeLibrary, l: int, x0, xf):
-    """The Pyomo GDP model of horizon l (before transformation)."""
+def gdp_model(library: PolytopeLibrary, l: int, x0, xf, objective: str = "feasibility"):
+    """The Pyomo GDP model of horizon l (before transformation).
+
+    objective effort: min sum_s sum_k e_sk with e_sk >= |c_{s,k+1} - c_{s,k}|.
+    """
     import pyomo.environ as pyo
     from pyomo.gdp import Disjunct, Disjunction
 
@@ -57,7 +60,16 @@ def gdp_model(library: PolytopeLibrary, l: int, x0, xf):
     for s in range(l - 1):
         for a, b in zip(state(seg.HT, s), state(seg.H0, s + 1)):
             model.link.add(a - b == 0)
-    model.obj = pyo.Objective(expr=0.0)
+    if objective == "effort":
+        model.K = pyo.RangeSet(1, n - 2)
+        model.e = pyo.Var(model.S, model.K, bounds=(0.0, None))
+        model.abs_pos = pyo.Constraint(model.S, model.K,
+                                       rule=lambda mm, s, k: mm.e[s, k] >= mm.w[s, k + 1] - mm.w[s, k])
+        model.abs_neg = pyo.Constraint(model.S, model.K,
+                                       rule=lambda mm, s, k: mm.e[s, k] >= mm.w[s, k] - mm.w[s, k + 1])
+        model.obj = pyo.Objective(expr=pyo.quicksum(model.e[s, k] for s in model.S for k in model.K))
+    else:
+        model.obj = pyo.Objective(expr=0.0)
     return model
 
 
@@ -77,7 +89,7 @@ class GdpFormulation(MilpFormulation):
 
         lib, l, x0, xf = self._context(model)
         bc = Stopwatch()
-        pm = gdp_model(lib, l, x0, xf)
+        pm = gdp_model(lib, l, x0, xf, model.info.get("objective", "feasibility"))
         pyo.TransformationFactory(self.transformation).apply_to(pm)
         load_ms = bc.ms
         from pyomo.contrib.appsi.solvers import Highs
@@ -90,7 +102,7 @@ class GdpFormulation(MilpFormulation):
         res = opt.solve(pm)
         t = sc.ms
         tc = str(res.termination_condition)
-        if "optimal" in tc.lower():
+        if "optimal" in tc.lower() or ("limit" in tc.lower() and res.best_feasible_objective is not None):
             res.solution_loader.load_vars()
             x = np.zeros(model.A.shape[1])
             W = np.array([[pyo.value(pm.w[s, j]) for j in range(lib.n)] for s in range(l)])
@@ -99,12 +111,18 @@ class GdpFormulation(MilpFormulation):
                 for i in range(lib.m):
                     ind = pm.use[s, i].binary_indicator_var
                     x[model.z_cols[s, i]] = pyo.value(ind) if ind.value is not None else 0.0
-            return HorizonOutcome(status="feasible", t_solve_ms=t, load_ms=load_ms, x=x)
+            if model.effort_cols is not None:
+                x[model.effort_cols] = [[pyo.value(pm.e[s, k]) for k in pm.K] for s in range(l)]
+            return HorizonOutcome(status="feasible", t_solve_ms=t, load_ms=load_ms, x=x,
+                                  proved_optimal="optimal" in tc.lower())
         if "infeasible" in tc.lower():
             return HorizonOutcome(status="infeasible", t_solve_ms=t, load_ms=load_ms)
         if "limit" in tc.lower():
             return HorizonOutcome(status="timeout", t_solve_ms=t, load_ms=load_ms)
         return HorizonOutcome(status="error", t_solve_ms=t, load_ms=load_ms, message=f"Pyomo: {tc}")
+
+    def option_names(self) -> set[str]:
+        return super().option_names() - {"support_rows"}  # gdp.bigm writes its own rows
 
     def solve(self, problem):
         self._problem = problem

@@ -17,7 +17,10 @@ Methods:
 - bigm-ortools-highs: OR-Tools model_builder with its own bundled HiGHS.
 CP-SAT is not offered: it cannot take continuous variables.
 
-Options: max_horizon (12).
+Options: max_horizon (12); objective, feasibility (the paper's CSP) or effort
+(min sum |c_{k+1} - c_k|, solved at the minimal horizon only, with a zero gap);
+support_rows (big-M only, default true: the aggregated support rows of
+`paamp_bench.builder`; false gives the textbook big-M).
 """
 
 from __future__ import annotations
@@ -28,24 +31,28 @@ from abc import abstractmethod
 import highspy
 import numpy as np
 
-from paamp_bench.builder import FormulationBuilder, ModelArrays
+from paamp_bench.builder import OBJECTIVES, ModelArrays, effort
 from paamp_bench.errors import InputError
 from paamp_bench.lp import new_highs, pass_arrays, quiet_stdout
 
 from .base import Formulation, Problem, Stopwatch, register
 
-DEFAULTS = {"max_horizon": 12}
+DEFAULTS = {"max_horizon": 12, "objective": "feasibility", "support_rows": True}
 
 
-def parse_options(options: dict, name: str) -> dict:
-    unknown = set(options) - set(DEFAULTS)
+def parse_options(options: dict, name: str, valid: set[str]) -> dict:
+    unknown = set(options) - valid
     if unknown:
-        raise InputError(f"unknown {name} option(s) {sorted(unknown)}: valid are {sorted(DEFAULTS)}")
-    opts = dict(DEFAULTS, **options)
+        raise InputError(f"unknown {name} option(s) {sorted(unknown)}: valid are {sorted(valid)}")
+    opts = {k: v for k, v in dict(DEFAULTS, **options).items() if k in valid}
     mh = opts["max_horizon"]
     if isinstance(mh, bool) or not isinstance(mh, (int, float)) or int(mh) != mh or mh < 1:
         raise InputError(f"max_horizon must be a positive integer, got {mh!r}")
     opts["max_horizon"] = int(mh)
+    if opts["objective"] not in OBJECTIVES:
+        raise InputError(f"objective must be one of {', '.join(OBJECTIVES)}, got {opts['objective']!r}")
+    if "support_rows" in opts and not isinstance(opts["support_rows"], bool):
+        raise InputError(f"support_rows must be true or false, got {opts['support_rows']!r}")
     return opts
 
 
@@ -59,12 +66,16 @@ class MilpFormulation(Formulation):
     form: str = "bigm"
     graph_aware: bool = False
 
+    def option_names(self) -> set[str]:
+        """The options this method takes: support_rows only where the builder's big-M arrays are solved."""
+        return set(DEFAULTS) - (set() if self.form == "bigm" else {"support_rows"})
+
     @abstractmethod
     def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
         """Solve one horizon's model within time_limit seconds."""
 
     def solve(self, problem: Problem):
-        opts = parse_options(problem.options, self.name)
+        opts = parse_options(problem.options, self.name, self.option_names())
         settings = dict(opts, time_limit=problem.time_limit, form=self.form, graph_aware=self.graph_aware)
         compile_clock = Stopwatch()
         builder = self.compiled(problem.library)
@@ -81,10 +92,28 @@ class MilpFormulation(Formulation):
                 status = "timeout"
                 message = f"time limit {problem.time_limit:g} s reached before horizon l = {l}"
                 break
+            def build(objective: str) -> ModelArrays:
+                return builder.milp(l, problem.x0, problem.xf, self.form, predecessors=pred,
+                                    objective=objective, support_rows=opts.get("support_rows", False))
+
             bc = Stopwatch()
-            model = builder.milp(l, problem.x0, problem.xf, self.form, predecessors=pred)
+            model = build("feasibility")
             build_ms = bc.ms
             out = self.solve_arrays(model, remaining)
+            # a shorter horizon is only a feasibility question; the objective matters at the first feasible l
+            if out["status"] == "feasible" and opts["objective"] != "feasibility":
+                first = out
+                bc = Stopwatch()
+                model = build(opts["objective"])
+                build_ms += bc.ms
+                out = self.solve_arrays(model, max(deadline - time.perf_counter(), 1e-3))
+                out["t_solve_ms"] += first["t_solve_ms"]
+                out["load_ms"] = out.get("load_ms", 0.0) + first.get("load_ms", 0.0)
+                if first.get("nodes") is not None:
+                    out["nodes"] = first["nodes"] + (out.get("nodes") or 0)
+                if out["status"] != "feasible":  # the feasible point of the first solve still stands
+                    first.update(proved_optimal=False, t_solve_ms=out["t_solve_ms"], load_ms=out["load_ms"])
+                    out = first
             t_build += build_ms + out.get("load_ms", 0.0)
             total_solve += out["t_solve_ms"]
             size = model.shape
@@ -92,7 +121,7 @@ class MilpFormulation(Formulation):
                                 "t_build_ms": build_ms + out.get("load_ms", 0.0), "nodes": out.get("nodes"),
                                 **model.shape})
             if out["status"] == "feasible":
-                status, sol = "solved", (l, model, out["x"])
+                status, sol = "solved", (l, model, out["x"], out.get("proved_optimal", True))
                 break
             if out["status"] == "infeasible":
                 continue
@@ -109,12 +138,21 @@ class MilpFormulation(Formulation):
                                nodes=int(sum(nodes)) if nodes else None, message=message,
                                per_horizon=per_horizon, model_size=size)
         if status == "solved":
-            l, model, x = sol
+            l, model, x, _ = sol
             z = x[model.z_cols]
             res.sequence = [int(i) for i in z.argmax(axis=1)]
             res.omegas = x[model.omega_cols].tolist()
             res.l = l
             res.lT = l * float(problem.library.system.T)
+            if opts["objective"] == "effort":
+                # at a proved optimum every e_sk is tight, so the solver's value must be the plan's effort
+                res.objective = float(model.c @ x) if sol[3] else effort(res.omegas)
+                if not np.isclose(res.objective, effort(res.omegas), rtol=1e-6, atol=1e-6):
+                    res.status = "error"
+                    res.message = (f"objective {res.objective:.9g} is not the plan's effort "
+                                   f"{effort(res.omegas):.9g}: the linearisation is wrong")
+                elif not sol[3]:
+                    res.message = "effort objective: best plan found, optimality not proved within the time limit"
             if np.any(np.abs(z.max(axis=1) - 1) > 1e-5):
                 res.message = "binary values not integral to 1e-5"
         return res
@@ -144,7 +182,7 @@ class HighsMilp(MilpFormulation):
         if st == highspy.HighsModelStatus.kTimeLimit:
             if h.getInfo().primal_solution_status == 2:  # a feasible point is all a CSP needs
                 return HorizonOutcome(status="feasible", t_solve_ms=t, nodes=nodes, load_ms=load_ms,
-                                      x=np.asarray(h.getSolution().col_value))
+                                      x=np.asarray(h.getSolution().col_value), proved_optimal=False)
             return HorizonOutcome(status="timeout", t_solve_ms=t, nodes=nodes, load_ms=load_ms)
         return HorizonOutcome(status="error", t_solve_ms=t, nodes=nodes, load_ms=load_ms,
                               message=f"HiGHS status {h.modelStatusToString(st)}")
@@ -184,7 +222,8 @@ class OrtoolsMilp(MilpFormulation):
         t = sc.ms
         if status in (mb.SolveStatus.OPTIMAL, mb.SolveStatus.FEASIBLE):
             x = np.asarray(solver.values(m.get_variables()).to_numpy(), dtype=float)
-            return HorizonOutcome(status="feasible", t_solve_ms=t, load_ms=load_ms, x=x)
+            return HorizonOutcome(status="feasible", t_solve_ms=t, load_ms=load_ms, x=x,
+                                  proved_optimal=status == mb.SolveStatus.OPTIMAL)
         if status == mb.SolveStatus.INFEASIBLE:
             return HorizonOutcome(status="infeasible", t_solve_ms=t, load_ms=load_ms)
         if status == mb.SolveStatus.NOT_SOLVED or t >= 0.98 * time_limit * 1e3:

@@ -21,6 +21,25 @@ and the membership omega_s in S_{pi_s} is written as
   sum_i z_si = 1;
 - graph-aware (either MILP): z_{s+1,j} <= sum_{i in pred(j)} z_si, which forbids
   every transition that is not an edge of the mode graph.
+
+Big-M also gets, by default, the aggregated support rows
+
+    sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si   for d in D = [I_n; H(0); H(T)],
+
+lo_i(d), hi_i(d) the min and max of d.omega over S_i. They are valid (one
+z_si is 1) and cut the big-M relaxation down to the z-weighted bounding
+boxes of the omegas and of the start and end states that the continuity rows
+couple; the hull form implies them. `support_rows=False` gives the textbook
+big-M.
+
+Objectives: feasibility (the paper's CSP, c = 0), or effort,
+
+    min sum_s sum_{k<N} |c_{s,k+1} - c_{s,k}|,
+
+an upper bound on the integral of |qdd| over the plan (int_0^T |qdd| dt <=
+sum_k |c_{k+1} - c_k| because qdd's Bernstein coefficients are N/T (c_{k+1} - c_k)
+and each basis function integrates to T/N), linearised by columns
+e_{s,k} >= +-(c_{s,k+1} - c_{s,k}).
 """
 
 from __future__ import annotations
@@ -36,6 +55,15 @@ from .library import PolytopeLibrary
 from .lp import INF, PolytopeLP
 
 
+OBJECTIVES = ("feasibility", "effort")
+
+
+def effort(omegas: np.ndarray) -> float:
+    """The effort objective of a plan: sum over segments of sum_k |c_{k+1} - c_k|."""
+    w = np.atleast_2d(np.asarray(omegas, dtype=float))
+    return float(np.abs(np.diff(w[:, 1:], axis=1)).sum())
+
+
 @dataclass
 class ModelArrays:
     """One LP/MILP in array form, plus where the omegas and binaries sit."""
@@ -49,6 +77,7 @@ class ModelArrays:
     integrality: np.ndarray
     omega_cols: np.ndarray  # (l, n)
     z_cols: np.ndarray | None = None  # (l, m) for MILPs
+    effort_cols: np.ndarray | None = None  # (l, n - 2) with the effort objective
     form: str = "sequence"
     info: dict = field(default_factory=dict)
 
@@ -90,15 +119,25 @@ class FormulationBuilder:
             raise InputError(f"{name}: polytope {bad} is unbounded or empty; big-M and hull need bounded sets")
 
     @cached_property
-    def bounding_boxes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per-polytope axis-aligned bounding boxes (m, n) each, 2 n LPs per polytope."""
-        lo = np.empty((self.m, self.n))
-        hi = np.empty((self.m, self.n))
-        eye = np.eye(self.n)
+    def support_directions(self) -> np.ndarray:
+        """D = [I_n; H(0); H(T)]: the coordinates and the two state maps that link segments."""
+        return np.vstack([np.eye(self.n), self.H0, self.HT])
+
+    @cached_property
+    def support_ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """min and max of D omega over each polytope, (m, n + 4) each: 2 (n + 4) LPs per polytope."""
+        D = self.support_directions
+        lo = np.empty((self.m, len(D)))
+        hi = np.empty((self.m, len(D)))
         for i, (Ai, bi) in enumerate(self.library.polytopes()):
-            lp = PolytopeLP(Ai, bi)
-            lo[i], hi[i] = lp.ranges(eye)
+            lo[i], hi[i] = PolytopeLP(Ai, bi).ranges(D)
         return lo, hi
+
+    @property
+    def bounding_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-polytope axis-aligned bounding boxes (m, n) each (the first n support directions)."""
+        lo, hi = self.support_ranges
+        return lo[:, :self.n], hi[:, :self.n]
 
     @cached_property
     def union_box(self) -> tuple[np.ndarray, np.ndarray]:
@@ -183,10 +222,16 @@ class FormulationBuilder:
 
     # ---- MILPs ------------------------------------------------------------------------------
     def milp(self, l: int, x0, xf, form: str = "bigm", predecessors: list[np.ndarray] | None = None,
-             objective: str = "feasibility") -> ModelArrays:
-        """Big-M or convex-hull MILP over a horizon of l segments (optionally graph-aware)."""
+             objective: str = "feasibility", support_rows: bool = True) -> ModelArrays:
+        """Big-M or convex-hull MILP over a horizon of l segments (optionally graph-aware).
+
+        `objective` is feasibility or effort; `support_rows` adds the aggregated
+        support rows to big-M (the hull implies them, so it ignores the flag).
+        """
         if form not in ("bigm", "hull"):
             raise InputError(f"unknown MILP form {form!r}: choose bigm or hull")
+        if objective not in OBJECTIVES:
+            raise InputError(f"unknown objective {objective!r}: choose one of {', '.join(OBJECTIVES)}")
         if not isinstance(l, (int, np.integer)) or l < 1:
             raise InputError(f"horizon l must be a positive integer, got {l!r}")
         self._check_bounded()
@@ -198,6 +243,9 @@ class FormulationBuilder:
         if form == "hull":
             dis_cols = ncols + np.arange(l * m * n).reshape(l, m, n)
             ncols += l * m * n
+        if objective == "effort":
+            effort_cols = ncols + np.arange(l * (n - 2)).reshape(l, n - 2)
+            ncols += l * (n - 2)
         lr, lc, lv, lrhs, r = self._linking(l, omega_cols, x0, xf)
         rows, cols, vals = [lr], [lc], [lv]
         lo_rows, hi_rows = [lrhs], [lrhs]
@@ -213,6 +261,20 @@ class FormulationBuilder:
                 lo_rows.append(np.full(R, -INF))
                 hi_rows.append(lib.b + self.big_m)
                 r += R
+                if support_rows:
+                    # D omega_s - sum_i hi_i(D) z_si <= 0 and D omega_s - sum_i lo_i(D) z_si >= 0
+                    D = self.support_directions
+                    slo, shi = self.support_ranges
+                    k = len(D)
+                    dr, dc = np.nonzero(D)
+                    zr = np.repeat(np.arange(k), m)
+                    zc = z_cols[s][np.tile(np.arange(m), k)]
+                    rows += [dr + r, zr + r, dr + r + k, zr + r + k]
+                    cols += [omega_cols[s][dc], zc, omega_cols[s][dc], zc]
+                    vals += [D[dr, dc], -shi.T.ravel(), D[dr, dc], -slo.T.ravel()]
+                    lo_rows += [np.full(k, -INF), np.zeros(k)]
+                    hi_rows += [np.zeros(k), np.full(k, INF)]
+                    r += 2 * k
             else:
                 # A_r omega_{s,i} - b_r z_{s,i} <= 0
                 rows += [coo.row + r, np.arange(R) + r]
@@ -255,6 +317,17 @@ class FormulationBuilder:
                     lo_rows.append(np.full(1, -INF))
                     hi_rows.append(np.zeros(1))
                     r += 1
+        if objective == "effort":
+            # e_sk - (c_{s,k+1} - c_{s,k}) >= 0 and e_sk + (c_{s,k+1} - c_{s,k}) >= 0
+            for sign in (-1.0, 1.0):
+                k = l * (n - 2)
+                rr = np.arange(k) + r
+                rows += [rr, rr, rr]
+                cols += [effort_cols.ravel(), omega_cols[:, 2:].ravel(), omega_cols[:, 1:-1].ravel()]
+                vals += [np.ones(k), np.full(k, sign), np.full(k, -sign)]
+                lo_rows.append(np.zeros(k))
+                hi_rows.append(np.full(k, INF))
+                r += k
         A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r, ncols))
         ulo, uhi = self.union_box
         col_lo = np.concatenate([np.tile(ulo, l), np.zeros(l * m)])
@@ -266,8 +339,13 @@ class FormulationBuilder:
             col_hi = np.concatenate([col_hi, np.tile(np.maximum(bhi, 0.0).ravel(), l)])
             integrality = np.concatenate([integrality, np.zeros(l * m * n, dtype=np.int8)])
         c = np.zeros(ncols)
-        if objective != "feasibility":
-            raise InputError(f"unknown objective {objective!r}: only 'feasibility' is implemented")
+        if objective == "effort":
+            # |c_{k+1} - c_k| <= 2 c_max bounds each e; the bound keeps the relaxation finite
+            c[effort_cols.ravel()] = 1.0
+            col_lo = np.concatenate([col_lo, np.zeros(effort_cols.size)])
+            col_hi = np.concatenate([col_hi, np.full(effort_cols.size, 2.0 * lib.system.c_max)])
+            integrality = np.concatenate([integrality, np.zeros(effort_cols.size, dtype=np.int8)])
         return ModelArrays(c, A, np.concatenate(lo_rows), np.concatenate(hi_rows), col_lo, col_hi,
-                           integrality, omega_cols, z_cols, form=form,
-                           info={"l": l, "graph_aware": predecessors is not None})
+                           integrality, omega_cols, z_cols, effort_cols if objective == "effort" else None,
+                           form=form, info={"l": l, "graph_aware": predecessors is not None, "objective": objective,
+                                 "support_rows": bool(support_rows and form == "bigm")})

@@ -42,13 +42,13 @@ def _cells(df: pd.DataFrame) -> pd.DataFrame:
     if df.empty:
         return df
     df = df.copy()
-    for col in ("t_solve_ms", "t_init_ms", "t_build_ms", "t_lp_ms", "k", "l", "lT", "nodes", "lps"):
+    for col in ("t_solve_ms", "t_init_ms", "t_build_ms", "t_lp_ms", "k", "l", "lT", "nodes", "lps", "objective"):
         df[col] = pd.to_numeric(df[col], errors="coerce")
     g = df.groupby("cell_id", sort=False)
     first = g.first()
     out = first[["system", "method", "settings", "status", "k", "l", "lT", "nodes", "lps", "rows", "cols",
                  "binaries", "solution_file", "solver", "solver_version", "message", "dense_max_torque",
-                 "per_horizon_ms", "verified"]].copy()
+                 "per_horizon_ms", "verified", "objective"]].copy()
     for col in ("t_solve_ms", "t_init_ms", "t_build_ms", "t_lp_ms"):
         out[col] = g[col].median()
     out["t_solve_iqr_ms"] = g["t_solve_ms"].quantile(0.75) - g["t_solve_ms"].quantile(0.25)
@@ -65,7 +65,13 @@ def _cells(df: pd.DataFrame) -> pd.DataFrame:
         lambda r: ",".join(f"{k}={'on' if _opt(r.settings, k) else 'off'}" for k in rules
                            if r.method == "bnb" and _opt(r.settings, k) is not None
                            and _opt(r.settings, k) != {"relax": False}.get(k, True)) or "default", axis=1)
+    out["milp_variant"] = out["settings"].map(
+        lambda s: ",".join(f"{k}={_opt(s, k)}" for k, d in MILP_OPTION_DEFAULTS.items()
+                           if _opt(s, k) is not None and _opt(s, k) != d) or "default")
     return out
+
+
+MILP_OPTION_DEFAULTS = {"support_rows": True, "objective": "feasibility"}
 
 
 def _fmt(x, digits=3):
@@ -145,7 +151,8 @@ def method_label(r) -> str:
 
 def formulation_cells(cells: pd.DataFrame) -> pd.DataFrame:
     """The paper library, sts in the paper's configuration (l_max 9), bnb with its default rules."""
-    paper = cells[(cells.decomposition == "paper") & (cells.bnb_variant == "default")]
+    paper = cells[(cells.decomposition == "paper") & (cells.bnb_variant == "default")
+                  & (cells.milp_variant == "default")]
     keep = paper[(paper.method != "sts") | ((paper.precondition != True) & (paper.lmax == 9))].copy()  # noqa: E712
     keep["label"] = keep.apply(method_label, axis=1)
     return keep
@@ -219,6 +226,41 @@ def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
         rows.append({"W #": int(r.system), "rules changed": r.bnb_variant, "status": r.status,
                      "l": _fmt(r.l, 0), "t_solve (ms)": _fmt(r.t_solve_ms, 1), "nodes": _fmt(r.nodes, 0),
                      "LPs": _fmt(r.lps, 0)})
+    return pd.DataFrame(rows)
+
+
+def table_support_rows(cells: pd.DataFrame) -> pd.DataFrame:
+    """Big-M with its aggregated support rows (default) beside the textbook big-M, same backend."""
+    sel = cells[(cells.decomposition == "paper") & cells.method.str.startswith("bigm-")
+                & cells.milp_variant.isin(["default", "support_rows=False"])]
+    ablated = sel[sel.milp_variant != "default"]
+    sel = sel[sel.set_index(["system", "method"]).index.isin(ablated.set_index(["system", "method"]).index)]
+    rows = []
+    for _, r in sel.sort_values(["system", "method", "milp_variant"]).iterrows():
+        rows.append({"W #": int(r.system), "method": r.method,
+                     "support rows": "off (textbook)" if r.milp_variant != "default" else "on (default)",
+                     "status": r.status, "l": _fmt(r.l, 0), "t_solve (ms)": _fmt(r.t_solve_ms, 1),
+                     "per horizon (ms)": r.per_horizon_ms, "nodes": _fmt(r.nodes, 0), "rows": _fmt(r.rows, 0)})
+    return pd.DataFrame(rows)
+
+
+def table_effort(cells: pd.DataFrame) -> pd.DataFrame:
+    """The minimum-effort objective at the minimal horizon, beside the effort of the feasibility plan."""
+    from .builder import effort
+
+    paper = cells[cells.decomposition == "paper"]
+    sel = paper[paper.milp_variant == "objective=effort"]
+    rows = []
+    for _, r in sel.sort_values(["system", "method"]).iterrows():
+        feas = paper[(paper.system == r.system) & (paper.method == r.method) & (paper.milp_variant == "default")]
+        plan = _solution(feas.solution_file.iloc[0]) if len(feas) else None
+        plan_effort = effort([s["omega"] for s in plan["segments"]]) if plan and plan.get("segments") else np.nan
+        rows.append({"W #": int(r.system), "method": r.method, "status": r.status, "l": _fmt(r.l, 0),
+                     "min effort": _fmt(r.objective), "proved": "no" if "not proved" in str(r.message) else
+                     ("yes" if r.status == "solved" else ""),
+                     "feasibility plan's effort": _fmt(plan_effort),
+                     "t_solve (ms)": _fmt(r.t_solve_ms, 1),
+                     "feasibility t_solve (ms)": _fmt(feas.t_solve_ms.iloc[0], 1) if len(feas) else ""})
     return pd.DataFrame(rows)
 
 
@@ -417,6 +459,14 @@ def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = N
                   _md(summary), "", _md(detail), ""]
         parts += ["## Horizons: proved minimal l (MILPs, bnb) against the l sts found\n",
                   _md(table_horizons(cells)), ""]
+        parts += ["## Big-M: what the support rows earn\n",
+                  "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si for "
+                  "d in [I; H(0); H(T)] (see `paamp_bench/builder.py`); `off` is the textbook big-M, "
+                  "same per-row M, same backend.\n", _md(table_support_rows(cells)), ""]
+        parts += ["## Minimum effort at the minimal horizon\n",
+                  "objective=effort: min sum |c_{k+1} - c_k| (an upper bound on the integral of |qdd|), "
+                  "solved after the horizon sweep's feasibility solves; t_solve includes both. The last "
+                  "columns are the same method's feasibility run.\n", _md(table_effort(cells)), ""]
         parts += ["## Branch-and-bound: what each rule earns\n",
                   "Each row switches rules off (or the hull relaxation on) against the default "
                   "(graph, distance, prefix on; relax off).\n", _md(table_bnb_rules(cells)), ""]
@@ -475,7 +525,9 @@ def _update_readme(cells: pd.DataFrame, version: str, df: pd.DataFrame, report_p
             "", f"**Formulations on the same libraries** (shifted geometric mean, shift {SHIFT_MS:g} ms, "
             "unsolved cells at their time limit)", "", _md(summary), "",
             "**Minimal horizons**: MILPs and bnb prove l; sts reports the l it found", "",
-            _md(table_horizons(cells)), "", "**Branch-and-bound rules**", "", _md(table_bnb_rules(cells)), "",
+            _md(table_horizons(cells)), "", "**Big-M: what the support rows earn** (textbook big-M is `off`)", "",
+            _md(table_support_rows(cells)), "", "**Minimum effort at the minimal horizon** (objective=effort)", "",
+            _md(table_effort(cells)), "", "**Branch-and-bound rules**", "", _md(table_bnb_rules(cells)), "",
             "**The two decompositions**", "", _md(table_decompositions(cells)), "",
             f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
             + ", ".join(f"[{k}]({plots}/trajectory-system-{k}.png)" for k in SYSTEMS)

@@ -53,6 +53,7 @@ class Result:
     verification: dict = field(default_factory=dict)
     per_horizon: list[dict] = field(default_factory=list)
     model_size: dict = field(default_factory=dict)
+    objective: float | None = None
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -117,6 +118,7 @@ class Result:
             "rows": self.model_size.get("rows"),
             "cols": self.model_size.get("cols"),
             "binaries": self.model_size.get("binaries"),
+            "objective": self.objective,
             "per_horizon_ms": json.dumps([round(h.get("t_solve_ms", 0.0), 3) for h in self.per_horizon]),
             "library_sha256": self.library_sha256[:16],
             "message": self.message,

@@ -57,11 +57,16 @@ PAPER_GRID = {
         {"method": "sts", "systems": ALL, "options": {"lmax": 9, "precondition": True}},
         {"method": "sts", "systems": ALL, "options": {"lmax": 300, "precondition": True}},
         {"method": "bnb", "systems": ALL, "options": {}},
-        {"method": "bigm-highs", "systems": ALL, "options": {}},
-        {"method": "hull-highs", "systems": ALL, "options": {}},
-        {"method": "bigm-graph-highs", "systems": ALL, "options": {}},
-        {"method": "bigm-scip", "systems": ALL, "options": {}},
-        {"method": "hull-scip", "systems": ALL, "options": {}},
+        # the MILPs: three repetitions where they solve, one where they run into the limit
+        *({"method": name, "systems": systems, "options": {}, "repeats": repeats}
+          for name in ("bigm-highs", "hull-highs", "bigm-graph-highs", "bigm-scip", "hull-scip")
+          for systems, repeats in (([3, 4, 7, 8], 3), ([1, 2, 5, 6], 1))),
+        # what big-M's support rows earn (the textbook big-M beside the default)
+        {"method": "bigm-highs", "systems": [3, 4, 7, 8], "options": {"support_rows": False}, "repeats": 1},
+        {"method": "bigm-scip", "systems": [3, 4, 7, 8], "options": {"support_rows": False}, "repeats": 1},
+        # the minimum-effort objective at the minimal horizon
+        *({"method": name, "systems": [3, 4, 7, 8], "options": {"objective": "effort"}, "repeats": 1}
+          for name in ("bigm-highs", "hull-highs", "bigm-scip")),
         # the second decomposition on the same queries
         {"method": "sts", "systems": ALL, "options": {"lmax": 9}, "library": CERTIFIED_BAND},
         {"method": "bnb", "systems": ALL, "options": {}, "library": CERTIFIED_BAND},
@@ -325,7 +330,7 @@ class CellProcess:
 # ---- the results file --------------------------------------------------------------------------
 COLUMNS = ["cell_id", "repeat", "system", "method", "settings", "status", "k", "l", "lT", "t_solve_ms",
            "t_init_ms", "t_build_ms", "t_lp_ms", "nodes", "lps", "sequence", "solver", "solver_version",
-           "verified", "max_sample_torque", "dense_max_torque", "replay_error", "rows", "cols", "binaries",
+           "verified", "max_sample_torque", "dense_max_torque", "replay_error", "rows", "cols", "binaries", "objective",
            "per_horizon_ms", "library_sha256", "message", "solution_file", "cell_wall_s", "calibration_ms",
            "code_version", "git_sha", "machine", "python", "versions", "timestamp"]
 

@@ -1,12 +1,19 @@
 """Every method on hand-built libraries with known answers; agreement between methods; bad input."""
 
+import itertools
+
 import numpy as np
 import pytest
+import scipy.sparse as sp
+from scipy.integrate import trapezoid
+from scipy.optimize import linprog
+from scipy.spatial import HalfspaceIntersection
 
 import handbuilt
 from formulations import REGISTRY, Problem, get_method
-from paamp_bench.builder import FormulationBuilder
+from paamp_bench.builder import FormulationBuilder, effort
 from paamp_bench.errors import InputError
+from paamp_bench.lp import chebyshev_ball, new_highs, pass_arrays
 
 EXACT = ["bigm-highs", "hull-highs", "bigm-graph-highs", "hull-graph-highs", "bigm-scip", "hull-scip",
          "bigm-ortools-highs", "gdp-bigm-highs", "gdp-hull-highs", "bnb"]
@@ -80,6 +87,129 @@ def test_bigm_rows_are_tight_and_valid(libraries):
     assert fb.big_m.std() > 0
 
 
+def test_support_ranges_match_vertex_enumeration(libraries):
+    """The LP support values behind the support rows equal min/max of D v over Qhull's vertices."""
+    lib = libraries[3]
+    fb = FormulationBuilder(lib)
+    lo, hi = fb.support_ranges
+    for i in (0, lib.m // 2, lib.m - 1):
+        A, b = lib.polytope(i)
+        centre, _ = chebyshev_ball(A, b)
+        V = HalfspaceIntersection(np.hstack([A, -b[:, None]]), centre).intersections
+        DV = V @ fb.support_directions.T
+        np.testing.assert_allclose(lo[i], DV.min(axis=0), atol=1e-6)
+        np.testing.assert_allclose(hi[i], DV.max(axis=0), atol=1e-6)
+
+
+def _relaxation_max(model, objective_cols, sign=1.0) -> float:
+    """max of sign * sum(x[objective_cols]) over the LP relaxation of `model`."""
+    h = new_highs()
+    c = np.zeros(model.A.shape[1])
+    c[objective_cols] = -sign
+    pass_arrays(h, c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi,
+                np.zeros_like(model.integrality))
+    h.run()
+    assert h.modelStatusToString(h.getModelStatus()) == "Optimal"
+    return -h.getInfo().objective_function_value
+
+
+def test_support_rows_are_valid_and_tighten_the_big_m_relaxation(libraries):
+    """A verified plan satisfies every row of the strengthened big-M (valid); over the LP relaxation
+    the strengthened model bounds the junction state more tightly than the textbook one (and never less)."""
+    lib = libraries[8]
+    fb = FormulationBuilder(lib)
+    x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
+    plan = get_method("bnb").run(Problem(lib, x0, xf, time_limit=60))
+    assert plan.status == "solved"
+    strong = fb.milp(plan.l, x0, xf, "bigm", support_rows=True)
+    weak = fb.milp(plan.l, x0, xf, "bigm", support_rows=False)
+    x = np.zeros(strong.A.shape[1])
+    x[strong.omega_cols] = np.asarray(plan.omegas)
+    x[strong.z_cols[np.arange(plan.l), plan.sequence]] = 1.0
+    Ax = strong.A @ x
+    assert np.all(Ax >= strong.row_lo - 1e-7) and np.all(Ax <= strong.row_hi + 1e-7)
+    assert strong.A.shape[0] == weak.A.shape[0] + plan.l * 2 * len(fb.support_directions)
+    gaps = []
+    for col in strong.omega_cols[1]:  # each parameter of the second segment, both directions
+        for sign in (1.0, -1.0):
+            gaps.append(_relaxation_max(weak, [col], sign) - _relaxation_max(strong, [col], sign))
+    assert min(gaps) > -1e-7 and max(gaps) > 1e-3
+
+
+def _brute_force_effort(lib, x0, xf, l) -> float:
+    """min effort over every sequence of l polytopes, each an LP assembled here with scipy (independent)."""
+    seg = lib.system.segment
+    n = lib.n
+    best = np.inf
+    for seq in itertools.product(range(lib.m), repeat=l):
+        nw, ne = l * n, l * (n - 2)
+        A_ub, b_ub = [], []
+        for s, i in enumerate(seq):
+            Ai, bi = lib.polytope(i)
+            A_ub.append(sp.hstack([sp.csr_matrix((len(bi), s * n)), Ai, sp.csr_matrix((len(bi), nw - (s + 1) * n + ne))]))
+            b_ub.append(bi)
+        D = np.zeros((ne, nw))
+        for s in range(l):
+            for k in range(n - 2):
+                D[s * (n - 2) + k, s * n + 2 + k] = 1.0
+                D[s * (n - 2) + k, s * n + 1 + k] = -1.0
+        E = np.eye(ne)
+        A_ub += [sp.csr_matrix(np.hstack([D, -E])), sp.csr_matrix(np.hstack([-D, -E]))]
+        b_ub += [np.zeros(ne), np.zeros(ne)]
+        A_eq = np.zeros((2 * (l + 1), nw + ne))
+        b_eq = np.zeros(2 * (l + 1))
+        A_eq[0:2, 0:n] = seg.H0
+        b_eq[0:2] = x0
+        for s in range(l - 1):
+            A_eq[2 + 2 * s:4 + 2 * s, s * n:(s + 1) * n] = seg.HT
+            A_eq[2 + 2 * s:4 + 2 * s, (s + 1) * n:(s + 2) * n] = -seg.H0
+        A_eq[-2:, (l - 1) * n:l * n] = seg.HT
+        b_eq[-2:] = xf
+        res = linprog(np.concatenate([np.zeros(nw), np.ones(ne)]), A_ub=sp.vstack(A_ub), b_ub=np.concatenate(b_ub),
+                      A_eq=A_eq, b_eq=b_eq, bounds=(None, None), method="highs")
+        if res.status == 0:
+            best = min(best, res.fun)
+    return best
+
+
+EFFORT = ["bigm-highs", "hull-highs", "bigm-graph-highs", "bigm-scip", "hull-scip", "bigm-ortools-highs",
+          "gdp-bigm-highs", "gdp-hull-highs"]
+
+
+@pytest.fixture(scope="module")
+def loop_effort():
+    lib, x0, xf = handbuilt.loop_needed()
+    return _brute_force_effort(lib, np.asarray(x0), np.asarray(xf), 4)
+
+
+@pytest.mark.parametrize("name", EFFORT)
+def test_min_effort_agrees_with_brute_force(name, loop_effort):
+    """Every MILP backend and the Pyomo GDP reference reach the same minimum effort at the minimal horizon,
+    the one found by enumerating all 4^4 sequences with an LP each."""
+    assert np.isfinite(loop_effort) and loop_effort > 0.5
+    r = get_method(name).run(problem(handbuilt.loop_needed, options={"objective": "effort"}))
+    assert r.status == "solved" and r.l == 4, r.message
+    assert r.objective == pytest.approx(loop_effort, rel=1e-6, abs=1e-7)
+    assert r.objective == pytest.approx(effort(r.omegas), rel=1e-12)
+    feasible_only = get_method(name).run(problem(handbuilt.loop_needed))
+    assert effort(feasible_only.omegas) >= r.objective - 1e-7
+
+
+def test_effort_bounds_the_integral_of_abs_qdd(rng, libraries):
+    """effort(omega) = sum_k |c_{k+1} - c_k| >= int_0^T |qdd| dt, by quadrature on random segments."""
+    for sid in (1, 8):
+        seg = libraries[sid].system.segment
+        t = np.linspace(0.0, seg.T, 4001)
+        rows = seg.qdd_rows(t)
+        for _ in range(50):
+            w = rng.normal(size=seg.n) * 3
+            integral = trapezoid(np.abs(rows @ w), t)
+            assert effort(w) >= integral - 1e-6
+        w = np.zeros(seg.n)
+        w[1:] = np.linspace(0.0, 2.0, seg.n - 1)  # monotone control points: the bound is attained
+        assert effort(w) == pytest.approx(trapezoid(np.abs(rows @ w), t), rel=1e-6)
+
+
 def test_unbounded_or_nan_library_refuses_to_compile():
     lib, x0, xf = handbuilt.two_step()
     bad = handbuilt.box_library([handbuilt.START])
@@ -113,7 +243,11 @@ def test_milp_time_limit_is_honest(libraries):
 
 @pytest.mark.parametrize("name,opts,needle", [("bnb", {"nope": 1}, "unknown bnb option"),
                                               ("bigm-highs", {"max_horizon": 0}, "max_horizon"),
-                                              ("bigm-highs", {"max_horizon": 2.5}, "max_horizon")])
+                                              ("bigm-highs", {"max_horizon": 2.5}, "max_horizon"),
+                                              ("bigm-highs", {"objective": "speed"}, "objective"),
+                                              ("bigm-highs", {"support_rows": "yes"}, "support_rows"),
+                                              ("hull-highs", {"support_rows": False}, "unknown hull-highs option"),
+                                              ("gdp-bigm-highs", {"support_rows": False}, "unknown")])
 def test_bad_method_options(name, opts, needle):
     with pytest.raises(InputError, match=needle):
         get_method(name).run(problem(handbuilt.two_step, options=opts))
