@@ -7,7 +7,8 @@
 transformed by Pyomo's gdp.bigm or gdp.hull and solved by HiGHS through
 Pyomo's appsi interface. It is slow to build (seconds at m = 100) and is
 here to cross-check the direct sparse builder, not to compete: the tests
-assert that both agree on feasibility and on the minimal horizon. gdp.mbigm
+assert that both agree on feasibility, on the minimal horizon and on the
+minimum effort. gdp.mbigm
 is deliberately not offered (it gave wrong answers here).
 
 Methods: gdp-bigm-highs, gdp-hull-highs. Options: max_horizon (12), objective (feasibility or effort).
@@ -23,9 +24,13 @@ from .base import Stopwatch, register
 from .milp import HorizonOutcome, MilpFormulation
 
 
-def gdp_model(library: PolytopeLibrary, l: int, x0, xf, objective: str = "feasibility"):
+def gdp_model(library: PolytopeLibrary, l: int, x0, xf, objective: str = "feasibility",
+              bounds: tuple[np.ndarray, np.ndarray] | None = None):
     """The Pyomo GDP model of horizon l (before transformation).
 
+    bounds: box for every omega_s (default the domain box; the sweep passes the union's
+    bounding box, the column bounds of the direct builder, so both models have the same
+    variable bounds and gdp.bigm derives its M from them).
     objective effort: min sum_s sum_k e_sk with e_sk >= |c_{s,k+1} - c_{s,k}|.
     """
     import pyomo.environ as pyo
@@ -37,7 +42,7 @@ def gdp_model(library: PolytopeLibrary, l: int, x0, xf, objective: str = "feasib
     model = pyo.ConcreteModel()
     model.S = pyo.RangeSet(0, l - 1)
     model.N = pyo.RangeSet(0, n - 1)
-    lo, hi = system.box_lower, system.box_upper
+    lo, hi = bounds if bounds is not None else (system.box_lower, system.box_upper)
     model.w = pyo.Var(model.S, model.N, bounds=lambda _m, s, j: (float(lo[j]), float(hi[j])))
 
     def in_polytope(d, s, i):
@@ -89,7 +94,8 @@ class GdpFormulation(MilpFormulation):
 
         lib, l, x0, xf = self._context(model)
         bc = Stopwatch()
-        pm = gdp_model(lib, l, x0, xf, model.info.get("objective", "feasibility"))
+        pm = gdp_model(lib, l, x0, xf, model.info.get("objective", "feasibility"),
+                       bounds=self.compiled(lib).union_box)
         pyo.TransformationFactory(self.transformation).apply_to(pm)
         load_ms = bc.ms
         from pyomo.contrib.appsi.solvers import Highs

@@ -4,9 +4,10 @@ The arrays come from the one builder (`paamp_bench.builder`); the backends
 only load them. The paper's problem has no fixed horizon, so each method
 solves l = 1, 2, ... up to `max_horizon` and reports the first feasible l:
 the minimal horizon on this library, proved by the infeasibility of every
-shorter one. t_solve is the solvers' time summed over the horizons tried
-(each horizon is also listed in per_horizon); t_build is the library compile
-(bounding boxes, per-row M) plus the model builds and loads. Every solver runs
+shorter one. t_solve is the solvers' time summed over the horizons tried (each
+horizon is also listed in per_horizon), and the time limit is a budget for it;
+t_build is the library compile (support ranges, per-row M) plus the model builds
+and loads. Every solver runs
 single-threaded so that the methods compete on equal terms.
 
 Methods:
@@ -25,7 +26,6 @@ support_rows (big-M only, default true: the aggregated support rows of
 
 from __future__ import annotations
 
-import time
 from abc import abstractmethod
 
 import highspy
@@ -84,13 +84,14 @@ class MilpFormulation(Formulation):
         t_build = compile_clock.ms
         per_horizon = []
         total_solve = 0.0
-        deadline = time.perf_counter() + problem.time_limit
+        # the limit is a budget for t_solve (the solvers' time), the quantity that is compared; model
+        # builds are apart, so a slow builder (Pyomo) does not eat its solver's budget
         status, message, sol, size = "not_found", "", None, {}
         for l in range(1, opts["max_horizon"] + 1):
-            remaining = deadline - time.perf_counter()
+            remaining = problem.time_limit - total_solve / 1e3
             if remaining <= 0:
                 status = "timeout"
-                message = f"time limit {problem.time_limit:g} s reached before horizon l = {l}"
+                message = f"solve-time budget {problem.time_limit:g} s spent before horizon l = {l}"
                 break
             def build(objective: str) -> ModelArrays:
                 return builder.milp(l, problem.x0, problem.xf, self.form, predecessors=pred,
@@ -106,7 +107,7 @@ class MilpFormulation(Formulation):
                 bc = Stopwatch()
                 model = build(opts["objective"])
                 build_ms += bc.ms
-                out = self.solve_arrays(model, max(deadline - time.perf_counter(), 1e-3))
+                out = self.solve_arrays(model, max(remaining - first["t_solve_ms"] / 1e3, 1e-3))
                 out["t_solve_ms"] += first["t_solve_ms"]
                 out["load_ms"] = out.get("load_ms", 0.0) + first.get("load_ms", 0.0)
                 if first.get("nodes") is not None:

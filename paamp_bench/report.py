@@ -152,7 +152,7 @@ def method_label(r) -> str:
 def formulation_cells(cells: pd.DataFrame) -> pd.DataFrame:
     """The paper library, sts in the paper's configuration (l_max 9), bnb with its default rules."""
     paper = cells[(cells.decomposition == "paper") & (cells.bnb_variant == "default")
-                  & (cells.milp_variant == "default")]
+                  & (cells.milp_variant == "default") & ~cells.method.str.startswith("gdp-")]
     keep = paper[(paper.method != "sts") | ((paper.precondition != True) & (paper.lmax == 9))].copy()  # noqa: E712
     keep["label"] = keep.apply(method_label, axis=1)
     return keep
@@ -241,6 +241,21 @@ def table_support_rows(cells: pd.DataFrame) -> pd.DataFrame:
                      "support rows": "off (textbook)" if r.milp_variant != "default" else "on (default)",
                      "status": r.status, "l": _fmt(r.l, 0), "t_solve (ms)": _fmt(r.t_solve_ms, 1),
                      "per horizon (ms)": r.per_horizon_ms, "nodes": _fmt(r.nodes, 0), "rows": _fmt(r.rows, 0)})
+    return pd.DataFrame(rows)
+
+
+def table_reference(cells: pd.DataFrame) -> pd.DataFrame:
+    """The Pyomo GDP references beside the direct builder's model of the same form, same backend."""
+    paper = cells[(cells.decomposition == "paper") & (cells.milp_variant == "default")]
+    rows = []
+    for _, r in paper[paper.method.str.startswith("gdp-")].sort_values(["system", "method"]).iterrows():
+        twin = r.method.removeprefix("gdp-")
+        d = paper[(paper.system == r.system) & (paper.method == twin)]
+        rows.append({"W #": int(r.system), "method": r.method, "status": r.status, "l": _fmt(r.l, 0),
+                     "t_solve (ms)": _fmt(r.t_solve_ms, 1), "build (ms)": _fmt(r.t_build_ms, 1),
+                     "per horizon (ms)": r.per_horizon_ms, "builder twin": twin,
+                     "twin status": d.status.iloc[0] if len(d) else "", "twin l": _fmt(d.l.iloc[0], 0) if len(d) else "",
+                     "twin t_solve (ms)": _fmt(d.t_solve_ms.iloc[0], 1) if len(d) else ""})
     return pd.DataFrame(rows)
 
 
@@ -463,6 +478,11 @@ def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = N
                   "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si for "
                   "d in [I; H(0); H(T)] (see `paamp_bench/builder.py`); `off` is the textbook big-M, "
                   "same per-row M, same backend.\n", _md(table_support_rows(cells)), ""]
+        parts += ["## The Pyomo GDP references beside the direct builder\n",
+                  "The same problem written readably (a Disjunct per segment and polytope, gdp.bigm / gdp.hull, "
+                  "HiGHS via appsi); its build (Pyomo model and transformation) is apart from t_solve. The twin "
+                  "is the direct builder's model of the same form in highspy (big-M with its support rows).\n",
+                  _md(table_reference(cells)), ""]
         parts += ["## Minimum effort at the minimal horizon\n",
                   "objective=effort: min sum |c_{k+1} - c_k| (an upper bound on the integral of |qdd|), "
                   "solved after the horizon sweep's feasibility solves; t_solve includes both. The last "
@@ -527,7 +547,9 @@ def _update_readme(cells: pd.DataFrame, version: str, df: pd.DataFrame, report_p
             "**Minimal horizons**: MILPs and bnb prove l; sts reports the l it found", "",
             _md(table_horizons(cells)), "", "**Big-M: what the support rows earn** (textbook big-M is `off`)", "",
             _md(table_support_rows(cells)), "", "**Minimum effort at the minimal horizon** (objective=effort)", "",
-            _md(table_effort(cells)), "", "**Branch-and-bound rules**", "", _md(table_bnb_rules(cells)), "",
+            _md(table_effort(cells)), "", "**The Pyomo GDP references** (build apart; twin: the direct builder's "
+            "model of the same form)", "", _md(table_reference(cells)), "",
+            "**Branch-and-bound rules**", "", _md(table_bnb_rules(cells)), "",
             "**The two decompositions**", "", _md(table_decompositions(cells)), "",
             f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
             + ", ".join(f"[{k}]({plots}/trajectory-system-{k}.png)" for k in SYSTEMS)

@@ -59,11 +59,15 @@ PAPER_GRID = {
         {"method": "bnb", "systems": ALL, "options": {}},
         # the MILPs: three repetitions where they solve, one where they run into the limit
         *({"method": name, "systems": systems, "options": {}, "repeats": repeats}
-          for name in ("bigm-highs", "hull-highs", "bigm-graph-highs", "bigm-scip", "hull-scip")
+          for name in ("bigm-highs", "hull-highs", "bigm-graph-highs", "hull-graph-highs", "bigm-scip", "hull-scip",
+                       "bigm-ortools-highs")
           for systems, repeats in (([3, 4, 7, 8], 3), ([1, 2, 5, 6], 1))),
         # what big-M's support rows earn (the textbook big-M beside the default)
         {"method": "bigm-highs", "systems": [3, 4, 7, 8], "options": {"support_rows": False}, "repeats": 1},
         {"method": "bigm-scip", "systems": [3, 4, 7, 8], "options": {"support_rows": False}, "repeats": 1},
+        # the readable Pyomo GDP references, on the systems every MILP solves
+        *({"method": name, "systems": [3, 4, 7, 8], "options": {}, "repeats": 1}
+          for name in ("gdp-bigm-highs", "gdp-hull-highs")),
         # the minimum-effort objective at the minimal horizon
         *({"method": name, "systems": [3, 4, 7, 8], "options": {"objective": "effort"}, "repeats": 1}
           for name in ("bigm-highs", "hull-highs", "bigm-scip")),
