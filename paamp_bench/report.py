@@ -532,7 +532,9 @@ def _update_readme(cells: pd.DataFrame, version: str, df: pd.DataFrame, report_p
     text = readme.read_text()
     if README_START not in text or README_END not in text:
         return
-    _, summary = table_formulations(cells)
+    detail, summary = table_formulations(cells)
+    milp_detail = detail[~detail["method"].isin(["bnb"]) & ~detail["method"].str.startswith("sts")] \
+        if len(detail) else detail
     rel = report_path.relative_to(ROOT) if report_path.is_relative_to(ROOT) else report_path
     plots = f"{Path(rel).parent}/plots"
     body = [README_START, "",
@@ -544,6 +546,9 @@ def _update_readme(cells: pd.DataFrame, version: str, df: pd.DataFrame, report_p
             "**The runtime pre-condition** (off in the paper's configuration)", "", _md(table_precondition(cells)),
             "", f"**Formulations on the same libraries** (shifted geometric mean, shift {SHIFT_MS:g} ms, "
             "unsolved cells at their time limit)", "", _md(summary), "",
+            "<details><summary><b>The MILPs per system</b>: minimal l, lT, t_solve in total and per horizon "
+            "(l = 1, 2, ...), nodes (HiGHS reports them; OR-Tools' model_builder does not), model size at the "
+            "last horizon, build time</summary>", "", _md(milp_detail), "", "</details>", "",
             "**Minimal horizons**: MILPs and bnb prove l; sts reports the l it found", "",
             _md(table_horizons(cells)), "", "**Big-M: what the support rows earn** (textbook big-M is `off`)", "",
             _md(table_support_rows(cells)), "", "**Minimum effort at the minimal horizon** (objective=effort)", "",
