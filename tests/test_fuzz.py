@@ -10,9 +10,14 @@ from formulations import Problem, get_method
 
 @st.composite
 def planted(draw):
-    """Random boxes around a random continuous plan (n = 3), plus random decoys."""
+    """Random boxes around a random continuous plan (n = 3), plus random decoys.
+
+    Numbers are dyadic (multiples of 1/8 and 1/64), so the boxes and states are exact in
+    floating point: a shorter plan either reaches xf or misses it by at least 1/64, never by
+    1e-7, where the solvers' feasibility tolerance (not the mathematics) would decide.
+    """
     l = draw(st.integers(1, 4))
-    c = [draw(st.floats(-1.5, 1.5)) for _ in range(l + 1)]
+    c = [draw(st.integers(-8, 8)) / 8 for _ in range(l + 1)]  # |q| <= 3.5 stays in the domain
     c[0] = 0.0
     q = [0.0]
     for s in range(l):
@@ -20,12 +25,13 @@ def planted(draw):
     plan = [np.array([q[s], c[s], c[s + 1]]) for s in range(l)]
     boxes = []
     for w in plan:
-        lo_w = draw(st.floats(0.01, 0.3))
-        hi_w = draw(st.floats(0.01, 0.3))
+        lo_w = draw(st.integers(1, 19)) / 64
+        hi_w = draw(st.integers(1, 19)) / 64
         boxes.append((w - lo_w, w + hi_w))
     for _ in range(draw(st.integers(0, 4))):
-        centre = np.array([draw(st.floats(-3, 3)), draw(st.floats(-2, 2)), draw(st.floats(-2, 2))])
-        half = draw(st.floats(0.05, 0.8))
+        centre = np.array([draw(st.integers(-24, 24)) / 8, draw(st.integers(-16, 16)) / 8,
+                           draw(st.integers(-16, 16)) / 8])
+        half = draw(st.integers(3, 51)) / 64
         boxes.append((centre - half, centre + half))
     order = draw(st.permutations(range(len(boxes))))
     boxes = [boxes[i] for i in order]
