@@ -87,6 +87,11 @@ def _md(df: pd.DataFrame) -> str:
     return df.to_markdown(index=False) if len(df) else "_no rows_"
 
 
+def _section(title: str, note: str, table: pd.DataFrame) -> list[str]:
+    """A report section: heading, one explanatory paragraph, the table."""
+    return [f"## {title}\n", note + "\n", _md(table), ""]
+
+
 def table_systems() -> pd.DataFrame:
     from .library import default_library_path, load_library
 
@@ -474,26 +479,25 @@ def write_report(results_path: Path = RESULTS / "runs.csv", out: Path | None = N
                   _md(summary), "", _md(detail), ""]
         parts += ["## Horizons: proved minimal l (MILPs, bnb) against the l sts found\n",
                   _md(table_horizons(cells)), ""]
-        parts += ["## Big-M: what the support rows earn\n",
-                  "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si for "
-                  "d in [I; H(0); H(T)] (see `paamp_bench/builder.py`); `off` is the textbook big-M, "
-                  "same per-row M, same backend.\n", _md(table_support_rows(cells)), ""]
-        parts += ["## The Pyomo GDP references beside the direct builder\n",
-                  "The same problem written readably (a Disjunct per segment and polytope, gdp.bigm / gdp.hull, "
-                  "HiGHS via appsi); its build (Pyomo model and transformation) is apart from t_solve. The twin "
-                  "is the direct builder's model of the same form in highspy (big-M with its support rows).\n",
-                  _md(table_reference(cells)), ""]
-        parts += ["## Minimum effort at the minimal horizon\n",
-                  "objective=effort: min sum |c_{k+1} - c_k| (an upper bound on the integral of |qdd|), "
-                  "solved after the horizon sweep's feasibility solves; t_solve includes both. The last "
-                  "columns are the same method's feasibility run.\n", _md(table_effort(cells)), ""]
-        parts += ["## Branch-and-bound: what each rule earns\n",
-                  "Each row switches rules off (or the hull relaxation on) against the default "
-                  "(graph, distance, prefix on; relax off).\n", _md(table_bnb_rules(cells)), ""]
-        parts += ["## The two decompositions on the same queries\n",
-                  "`paper`: the IRIS-NP sphere variant, certified by band cuts; `certified-band`: built "
-                  "certified from the linear torque bounds around each seed.\n",
-                  _md(table_decompositions(cells)), ""]
+        parts += _section("Big-M: what the support rows earn",
+                          "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si "
+                          "for d in [I; H(0); H(T)] (see `paamp_bench/builder.py`); `off` is the textbook big-M, "
+                          "same per-row M, same backend.", table_support_rows(cells))
+        parts += _section("The Pyomo GDP references beside the direct builder",
+                          "The same problem written readably (a Disjunct per segment and polytope, gdp.bigm / "
+                          "gdp.hull, HiGHS via appsi); its build (Pyomo model and transformation) is apart from "
+                          "t_solve. The twin is the direct builder's model of the same form in highspy (big-M with "
+                          "its support rows).", table_reference(cells))
+        parts += _section("Minimum effort at the minimal horizon",
+                          "objective=effort: min sum |c_{k+1} - c_k| (an upper bound on the integral of |qdd|), "
+                          "solved after the horizon sweep's feasibility solves; t_solve includes both. The last "
+                          "columns are the same method's feasibility run.", table_effort(cells))
+        parts += _section("Branch-and-bound: what each rule earns",
+                          "Each row switches rules off (or the hull relaxation on) against the default "
+                          "(graph, distance, prefix on; relax off).", table_bnb_rules(cells))
+        parts += _section("The two decompositions on the same queries",
+                          "`paper`: the IRIS-NP sphere variant, certified by band cuts; `certified-band`: built "
+                          "certified from the linear torque bounds around each seed.", table_decompositions(cells))
         tr = plot_trajectories(cells, plots)
         ph = plot_phase(cells, plots)
         pp = plot_performance_profile(cells, plots)
