@@ -11,22 +11,24 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Callable
+from typing import BinaryIO, Callable
 
 
-def atomic_write(path: str | os.PathLike, data: str | bytes | Callable[[str], None]) -> Path:
-    """Write `data` (text, bytes, or a function that writes a file at the path it is given) to `path`."""
+def atomic_write(path: str | os.PathLike, data: str | bytes | Callable[[BinaryIO], None]) -> Path:
+    """Write `data` (text, bytes, or a function that writes into the open binary file it is given) to `path`.
+
+    The folder must exist: creating missing folders silently hides a mistyped path.
+    """
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        if callable(data):
-            os.close(fd)
-            data(tmp)
-        else:
-            with os.fdopen(fd, "wb") as f:
+        with os.fdopen(fd, "wb") as f:
+            if callable(data):
+                data(f)
+            else:
                 f.write(data.encode() if isinstance(data, str) else data)
-                f.flush()
-                os.fsync(f.fileno())
+            f.flush()
+            os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
