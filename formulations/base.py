@@ -5,24 +5,30 @@ options) into a `Result`. `Formulation.run` wraps `solve` with the
 verifier: a result is reported as solved only if the independent check of
 `paamp_bench.verify` passes; otherwise its status becomes error with the
 verifier's findings. Register a new method with `@register`.
+
+Each method declares its options as a typed schema (`Option`): name, type,
+default, range or choices, one-line help. `Formulation.resolve_options` parses
+strictly (a boolean is JSON true/false only; an integer option takes 3 or 3.0,
+never 3.5 or "3") and fills every default in, so that one resolved dictionary
+names one configuration: it is what a results record's key holds.
 """
 
 from __future__ import annotations
 
-import math
 import time
 import traceback
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
+from paamp_bench.builder import effort
 from paamp_bench.errors import InputError, require_finite
 from paamp_bench.graph import ModeGraph, mode_graph
 from paamp_bench.library import PolytopeLibrary
-from paamp_bench.results import Result
+from paamp_bench.records import Result
 from paamp_bench.verify import verify_plan
 
 REGISTRY: dict[str, type["Formulation"]] = {}
@@ -43,6 +49,65 @@ def get_method(name: str) -> "Formulation":
     if name not in REGISTRY:
         raise InputError(f"unknown method {name!r}: available methods are {', '.join(sorted(REGISTRY))}")
     return REGISTRY[name]()
+
+
+OPTION_TYPES = {"bool": bool, "int": int, "float": float, "str": str}
+
+
+@dataclass(frozen=True)
+class Option:
+    """One declared option of a method: parsed strictly, normalised (an int option's 9.0 is 9)."""
+
+    name: str
+    type: str  # one of OPTION_TYPES
+    default: Any
+    help: str
+    minimum: float | None = None  # inclusive
+    maximum: float | None = None  # inclusive
+    exclusive_minimum: bool = False  # minimum itself not allowed (a positive float)
+    choices: tuple[str, ...] | None = None
+
+    def allowed(self) -> str:
+        """The allowed values in words, for error messages and --help."""
+        if self.type == "bool":
+            return "true or false"
+        if self.choices:
+            return "one of " + ", ".join(self.choices)
+        low = "" if self.minimum is None else f"{'>' if self.exclusive_minimum else '>='} {self.minimum:g}"
+        high = "" if self.maximum is None else f"<= {self.maximum:g}"
+        bounds = " and ".join(b for b in (low, high) if b)
+        return f"{'an integer' if self.type == 'int' else 'a number'}{' ' + bounds if bounds else ''}"
+
+    def parse(self, value: Any, method: str) -> Any:
+        """The normalised value, or InputError naming the method, the option and what it allows."""
+        def bad() -> InputError:
+            return InputError(f"{method} option {self.name} must be {self.allowed()}, got {value!r}")
+
+        if self.type == "bool":
+            if not isinstance(value, bool):
+                raise bad()
+            return value
+        if self.type == "str":
+            if not isinstance(value, str) or (self.choices and value not in self.choices):
+                raise bad()
+            return value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise bad()
+        if self.type == "int":
+            if int(value) != value:
+                raise bad()
+            value = int(value)
+        else:
+            value = float(value)
+        if self.minimum is not None and (value < self.minimum or (self.exclusive_minimum and value == self.minimum)):
+            raise bad()
+        if self.maximum is not None and value > self.maximum:
+            raise bad()
+        return value
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "type": self.type, "default": self.default, "allowed": self.allowed(),
+                "help": self.help}
 
 
 @dataclass
@@ -90,6 +155,29 @@ class Formulation(ABC):
     name: ClassVar[str] = ""
     description: ClassVar[str] = ""
     solver: ClassVar[str] = ""
+    options: ClassVar[tuple[Option, ...]] = ()
+
+    @classmethod
+    def resolve_options(cls, given: dict) -> dict:
+        """Every declared option, parsed strictly, defaults filled in; unknown names refused."""
+        if not isinstance(given, dict):
+            raise InputError(f"{cls.name} options must be a JSON object, got {given!r}")
+        schema = {o.name: o for o in cls.options}
+        unknown = sorted(set(given) - set(schema))
+        if unknown:
+            raise InputError(f"unknown {cls.name} option(s) {unknown}: valid are {sorted(schema) or 'none'}")
+        resolved = {name: o.parse(given.get(name, o.default), cls.name) for name, o in schema.items()}
+        cls.check_options(resolved)
+        return resolved
+
+    @classmethod
+    def check_options(cls, opts: dict) -> None:
+        """Checks across options (for example lmax >= lmin); raise InputError. None by default."""
+
+    @classmethod
+    def schema_json(cls) -> dict:
+        return {"name": cls.name, "description": cls.description, "solver": cls.solver,
+                "options": [o.to_json() for o in cls.options]}
 
     @abstractmethod
     def solve(self, problem: Problem) -> Result:
@@ -124,17 +212,19 @@ class Formulation(ABC):
 
     def run(self, problem: Problem) -> Result:
         """solve() then verify; exceptions in a backend become status error, not a traceback."""
+        options = self.resolve_options(problem.options)  # bad options are the user's: InputError, not a result
         try:
             result = self.solve(problem)
         except InputError:
             raise
         except Exception as exc:  # a backend failure is a result, not a crash
-            return self.base_result(problem, "error", dict(problem.options),
+            return self.base_result(problem, "error", dict(options, time_limit=problem.time_limit),
                                     message=f"{type(exc).__name__}: {exc} | "
                                             + traceback.format_exc(limit=2).strip().splitlines()[-1])
         if result.sequence:
             check = verify_plan(problem.library, problem.x0, problem.xf, result.sequence, result.omegas)
             result.verification = check.to_dict()
+            result.plan_effort = effort(result.omegas)
             if result.status == "solved" and not check.ok:
                 result.status = "error"
                 result.message = "verification failed: " + "; ".join(check.failures)
@@ -159,6 +249,3 @@ class Stopwatch:
     def expired(self, seconds: float) -> bool:
         return time.perf_counter() - self.start >= seconds
 
-
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)

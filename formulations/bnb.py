@@ -42,30 +42,12 @@ import time
 import highspy
 import numpy as np
 
-from paamp_bench.builder import FormulationBuilder
+from paamp_bench.builder import FormulationBuilder, SequenceLP
 from paamp_bench.errors import InputError
 from paamp_bench.lp import new_highs, pass_arrays
 
-from .base import Formulation, Problem, Stopwatch, register
-from .sts import SequenceLP
+from .base import Formulation, Option, Problem, Stopwatch, register
 
-DEFAULTS = {"graph": True, "distance": True, "prefix": True, "relax": False, "max_horizon": 12}
-
-
-def parse_options(options: dict) -> dict:
-    unknown = set(options) - set(DEFAULTS)
-    if unknown:
-        raise InputError(f"unknown bnb option(s) {sorted(unknown)}: valid are {sorted(DEFAULTS)}")
-    opts = dict(DEFAULTS, **options)
-    for key in ("graph", "distance", "prefix", "relax"):
-        opts[key] = bool(opts[key])
-    mh = opts["max_horizon"]
-    if isinstance(mh, bool) or int(mh) != mh or mh < 1:
-        raise InputError(f"max_horizon must be a positive integer, got {mh!r}")
-    opts["max_horizon"] = int(mh)
-    if opts["distance"] and not opts["graph"]:
-        opts["distance"] = False  # distances are measured in the graph
-    return opts
 
 
 class _Timeout(Exception):
@@ -111,9 +93,22 @@ class BranchAndBound(Formulation):
     name = "bnb"
     description = "branch-and-bound on the disjunctions: prefix order, mode graph, hull LP warm starts (highspy)"
     solver = "highs"
+    options = (
+        Option("graph", "bool", True, "children of pi_k are its mode-graph successors; ends in the boundary sets"),
+        Option("distance", "bool", True, "prune when k + graph distance to a goal polytope > l (needs graph)"),
+        Option("prefix", "bool", True, "prune a prefix whose forward reachable set from x0 is empty (one LP)"),
+        Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
+        Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1),
+    )
+
+    @classmethod
+    def check_options(cls, opts: dict) -> None:
+        if opts["distance"] and not opts["graph"]:
+            raise InputError("bnb option distance=true needs graph=true (distances are measured in the mode "
+                             "graph): set distance=false too")
 
     def solve(self, problem: Problem):
-        opts = parse_options(problem.options)
+        opts = self.resolve_options(problem.options)
         settings = dict(opts, time_limit=problem.time_limit)
         build = Stopwatch()
         lib = problem.library

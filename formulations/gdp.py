@@ -127,9 +127,6 @@ class GdpFormulation(MilpFormulation):
             return HorizonOutcome(status="timeout", t_solve_ms=t, load_ms=load_ms)
         return HorizonOutcome(status="error", t_solve_ms=t, load_ms=load_ms, message=f"Pyomo: {tc}")
 
-    def option_names(self) -> set[str]:
-        return super().option_names() - {"support_rows"}  # gdp.bigm writes its own rows
-
     def solve(self, problem):
         self._problem = problem
         return super().solve(problem)

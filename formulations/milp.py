@@ -32,28 +32,15 @@ import highspy
 import numpy as np
 
 from paamp_bench.builder import OBJECTIVES, ModelArrays, effort
-from paamp_bench.errors import InputError
 from paamp_bench.lp import new_highs, pass_arrays, quiet_stdout
 
-from .base import Formulation, Problem, Stopwatch, register
+from .base import Formulation, Option, Problem, Stopwatch, register
 
-DEFAULTS = {"max_horizon": 12, "objective": "feasibility", "support_rows": True}
-
-
-def parse_options(options: dict, name: str, valid: set[str]) -> dict:
-    unknown = set(options) - valid
-    if unknown:
-        raise InputError(f"unknown {name} option(s) {sorted(unknown)}: valid are {sorted(valid)}")
-    opts = {k: v for k, v in dict(DEFAULTS, **options).items() if k in valid}
-    mh = opts["max_horizon"]
-    if isinstance(mh, bool) or not isinstance(mh, (int, float)) or int(mh) != mh or mh < 1:
-        raise InputError(f"max_horizon must be a positive integer, got {mh!r}")
-    opts["max_horizon"] = int(mh)
-    if opts["objective"] not in OBJECTIVES:
-        raise InputError(f"objective must be one of {', '.join(OBJECTIVES)}, got {opts['objective']!r}")
-    if "support_rows" in opts and not isinstance(opts["support_rows"], bool):
-        raise InputError(f"support_rows must be true or false, got {opts['support_rows']!r}")
-    return opts
+MAX_HORIZON = Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1)
+OBJECTIVE = Option("objective", "str", "feasibility",
+                   "feasibility: the paper's CSP; effort: min sum |c_{k+1} - c_k| at the minimal horizon",
+                   choices=OBJECTIVES)
+SUPPORT_ROWS = Option("support_rows", "bool", True, "big-M: add the aggregated support rows (false: textbook)")
 
 
 class HorizonOutcome(dict):
@@ -65,17 +52,14 @@ class MilpFormulation(Formulation):
 
     form: str = "bigm"
     graph_aware: bool = False
-
-    def option_names(self) -> set[str]:
-        """The options this method takes: support_rows only where the builder's big-M arrays are solved."""
-        return set(DEFAULTS) - (set() if self.form == "bigm" else {"support_rows"})
+    options = (MAX_HORIZON, OBJECTIVE)  # big-M forms of the builder add SUPPORT_ROWS (see _make)
 
     @abstractmethod
     def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
         """Solve one horizon's model within time_limit seconds."""
 
     def solve(self, problem: Problem):
-        opts = parse_options(problem.options, self.name, self.option_names())
+        opts = self.resolve_options(problem.options)
         settings = dict(opts, time_limit=problem.time_limit, form=self.form, graph_aware=self.graph_aware)
         compile_clock = Stopwatch()
         builder = self.compiled(problem.library)
@@ -235,7 +219,8 @@ class OrtoolsMilp(MilpFormulation):
 
 def _make(name: str, base: type, form: str, graph_aware: bool = False, backend: str | None = None,
           description: str = "") -> type:
-    attrs = {"name": name, "form": form, "graph_aware": graph_aware, "description": description}
+    attrs = {"name": name, "form": form, "graph_aware": graph_aware, "description": description,
+             "options": (MAX_HORIZON, OBJECTIVE, SUPPORT_ROWS) if form == "bigm" else (MAX_HORIZON, OBJECTIVE)}
     if backend is not None:
         attrs["backend"] = backend
         attrs["solver"] = f"ortools-{backend}"

@@ -18,79 +18,41 @@ each partial walk's forward reachable set from x0 before extending it).
 
 from __future__ import annotations
 
-import highspy
 import numpy as np
 
-from paamp_bench.builder import FormulationBuilder
+from paamp_bench.builder import SequenceLP
 from paamp_bench.errors import InputError
 from paamp_bench.graph import WalkSearch
-from paamp_bench.lp import new_highs, pass_arrays
 
-from .base import Formulation, Problem, Stopwatch, register
-
-DEFAULTS = {"lmax": 9.0, "lmin": 1.0, "kmax": 2.0, "prune": True, "max_segments": 12, "precondition": False,
-            "volume_scale": "root", "presolve": "off"}
-
-
-class SequenceLP:
-    """The fixed-sequence LP (eq. (7) with pi fixed) on one reused, presolve-off Highs object."""
-
-    def __init__(self, builder: FormulationBuilder, presolve: str = "off"):
-        self.builder = builder
-        self.h = new_highs()
-        self.h.setOptionValue("presolve", presolve)
-        # measured on this library's sequence LPs: Dantzig pricing and no scaling are the fastest dual simplex
-        self.h.setOptionValue("simplex_dual_edge_weight_strategy", 0)
-        self.h.setOptionValue("simplex_scale_strategy", 0)
-        self.count = 0
-
-    def solve(self, sequence, x0, xf) -> tuple[bool, np.ndarray | None]:
-        """(admissible, omegas (l, n) or None). xf None tests only forward reachability from x0."""
-        model = self.builder.sequence_lp(sequence, x0, xf)
-        pass_arrays(self.h, model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi)
-        self.h.run()
-        self.count += 1
-        if self.h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
-            return False, None
-        x = np.asarray(self.h.getSolution().col_value)
-        return True, x[model.omega_cols]
-
-
-def parse_options(options: dict) -> dict:
-    opts = dict(DEFAULTS)
-    unknown = set(options) - set(DEFAULTS)
-    if unknown:
-        raise InputError(f"unknown sts option(s) {sorted(unknown)}: valid are {sorted(DEFAULTS)}")
-    opts.update(options)
-    for key in ("lmax", "lmin", "kmax"):
-        try:
-            opts[key] = float(opts[key])
-        except (TypeError, ValueError):
-            raise InputError(f"{key} must be a number, got {opts[key]!r}") from None
-        if not np.isfinite(opts[key]) or opts[key] <= 0:
-            raise InputError(f"{key} must be a positive finite number, got {opts[key]}")
-    if opts["lmax"] < opts["lmin"]:
-        raise InputError(f"lmax ({opts['lmax']}) must be >= lmin ({opts['lmin']})")
-    if int(opts["max_segments"]) != opts["max_segments"] or opts["max_segments"] < 1:
-        raise InputError(f"max_segments must be a positive integer, got {opts['max_segments']}")
-    opts["max_segments"] = int(opts["max_segments"])
-    opts["prune"] = bool(opts["prune"])
-    opts["precondition"] = bool(opts["precondition"])
-    if opts["volume_scale"] not in ("raw", "root", "log"):
-        raise InputError(f"volume_scale must be raw, root or log, got {opts['volume_scale']!r}")
-    if opts["presolve"] not in ("on", "off"):
-        raise InputError(f"presolve must be on or off, got {opts['presolve']!r}")
-    return opts
-
+from .base import Formulation, Option, Problem, Stopwatch, register
 
 @register
 class SequenceThenSolve(Formulation):
     name = "sts"
     description = "paper Algorithm 1: volume-heuristic k-shortest walks + fixed-sequence LP (highspy)"
     solver = "highs"
+    options = (
+        Option("lmax", "float", 9.0, "edge cost at the mean volume mu (paper l_max; 1, 9, 300 in its tables)",
+               minimum=0.0, exclusive_minimum=True),
+        Option("lmin", "float", 1.0, "edge cost at volume >= mu + kmax sigma, and of boundary edges",
+               minimum=0.0, exclusive_minimum=True),
+        Option("kmax", "float", 2.0, "standard deviations above mu at which the cost reaches lmin",
+               minimum=0.0, exclusive_minimum=True),
+        Option("prune", "bool", True, "drop edges with volume below mu, as the paper does (loses completeness)"),
+        Option("max_segments", "int", 12, "longest walk (segments) the search generates", minimum=1),
+        Option("precondition", "bool", False, "test each partial walk's forward reachable set before extending"),
+        Option("volume_scale", "str", "root", "volume transform before the normal fit",
+               choices=("raw", "root", "log")),
+        Option("presolve", "str", "off", "HiGHS presolve for the sequence LP", choices=("on", "off")),
+    )
+
+    @classmethod
+    def check_options(cls, opts: dict) -> None:
+        if opts["lmax"] < opts["lmin"]:
+            raise InputError(f"sts option lmax ({opts['lmax']:g}) must be >= lmin ({opts['lmin']:g})")
 
     def solve(self, problem: Problem) -> "Result":  # noqa: F821
-        opts = parse_options(problem.options)
+        opts = self.resolve_options(problem.options)
         settings = dict(opts, max_candidates=problem.max_candidates, time_limit=problem.time_limit)
         build = Stopwatch()
         graph = problem.graph

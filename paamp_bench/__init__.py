@@ -1,6 +1,6 @@
 """paamp-bench: reproduce, check and extend PAAMP (Jaitly & Farzan) as a MILP benchmark.
 
-Pipeline (DESIGN.md section 2):
+Pipeline:
 System -> PolytopeLibrary -> ModeGraph -> Formulation -> Result -> report.
 """
 

@@ -47,12 +47,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import cached_property
 
+import highspy
 import numpy as np
 import scipy.sparse as sp
 
 from .errors import InputError
 from .library import PolytopeLibrary
-from .lp import INF, PolytopeLP
+from .lp import INF, PolytopeLP, new_highs, pass_arrays
 
 
 OBJECTIVES = ("feasibility", "effort")
@@ -349,3 +350,27 @@ class FormulationBuilder:
                            integrality, omega_cols, z_cols, effort_cols if objective == "effort" else None,
                            form=form, info={"l": l, "graph_aware": predecessors is not None, "objective": objective,
                                  "support_rows": bool(support_rows and form == "bigm")})
+
+
+class SequenceLP:
+    """The fixed-sequence LP (eq. (7) with pi fixed) on one reused, presolve-off Highs object."""
+
+    def __init__(self, builder: "FormulationBuilder", presolve: str = "off"):
+        self.builder = builder
+        self.h = new_highs()
+        self.h.setOptionValue("presolve", presolve)
+        # measured on this library's sequence LPs: Dantzig pricing and no scaling are the fastest dual simplex
+        self.h.setOptionValue("simplex_dual_edge_weight_strategy", 0)
+        self.h.setOptionValue("simplex_scale_strategy", 0)
+        self.count = 0
+
+    def solve(self, sequence, x0, xf) -> tuple[bool, np.ndarray | None]:
+        """(admissible, omegas (l, n) or None). xf None tests only forward reachability from x0."""
+        model = self.builder.sequence_lp(sequence, x0, xf)
+        pass_arrays(self.h, model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi)
+        self.h.run()
+        self.count += 1
+        if self.h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return False, None
+        x = np.asarray(self.h.getSolution().col_value)
+        return True, x[model.omega_cols]

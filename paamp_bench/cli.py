@@ -13,7 +13,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from .errors import InputError
 from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, systems_table
@@ -86,24 +85,44 @@ def cmd_methods(args) -> int:
     from formulations import REGISTRY
 
     if args.json:
-        print(json.dumps(sorted(REGISTRY)))
-    else:
-        if not REGISTRY:
-            print("no methods registered")
-        for name in sorted(REGISTRY):
-            print(f"{name:20s} {REGISTRY[name].description}")
+        print(json.dumps([REGISTRY[name].schema_json() for name in sorted(REGISTRY)], indent=2))
+        return 0
+    print(methods_help())
     return 0
 
 
+def methods_help() -> str:
+    """Every registered method with its options (name, type, default, allowed values, help)."""
+    from formulations import REGISTRY
+
+    lines = []
+    for name in sorted(REGISTRY):
+        cls = REGISTRY[name]
+        lines.append(f"{name}: {cls.description}")
+        for o in cls.options:
+            lines.append(f"    {o.name}={json.dumps(o.default)}  ({o.type}, {o.allowed()}) {o.help}")
+    return "\n".join(lines)
+
+
 def cmd_decompose(args) -> int:
-    from .decompose import decompose
+    from .decompose import decompose, write_library_facts
     from .library import default_library_path
 
-    lib = decompose(args.system, args.method, args.seed, workers=args.workers, progress=None)
     out = Path(args.out) if args.out else default_library_path(args.system)
+    # every check before the build, which takes seconds to minutes
+    if out.is_dir():
+        raise InputError(f"--out {out}: is a folder; give a .npz file name")
+    if out.suffix != ".npz":
+        raise InputError(f"--out {out}: a library file ends in .npz")
+    if not out.parent.is_dir():
+        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    if out.exists() and not args.force:
+        raise InputError(f"--out {out}: exists (a committed library?); pass --force to replace it")
+    lib = decompose(args.system, args.method, args.seed, workers=args.workers, progress=None)
     lib.save(out)
+    facts = write_library_facts(lib)
     print(f"system {args.system}: {lib.m} certified polytopes ({args.method}, seed {args.seed}) "
-          f"in {lib.meta['build_seconds']:.1f} s -> {out} (sha256 {lib.sha256[:16]})")
+          f"in {lib.meta['build_seconds']:.1f} s -> {out} (sha256 {lib.sha256[:16]}; facts {facts.name})")
     return 0
 
 
@@ -117,7 +136,13 @@ def _load(args):
 def cmd_library_stats(args) -> int:
     from .library import library_stats
 
-    df = library_stats(_load(args), samples=args.samples)
+    lib = _load(args)
+    if args.save:
+        from .decompose import write_library_facts
+
+        print(f"facts written to {write_library_facts(lib, samples=args.samples)}")
+        return 0
+    df = library_stats(lib, samples=args.samples)
     if args.json:
         print(df.to_json(orient="records", indent=2))
     else:
@@ -179,110 +204,199 @@ def cmd_solve(args) -> int:
 
 
 def cmd_run_all(args) -> int:
-    from .runner import run_all_cli
+    import time
 
-    return run_all_cli(args)
+    from .runner import expand, load_grid, run_grid
+
+    grid = load_grid("quick" if args.quick else args.grid)
+    cells = expand(grid, args.systems, args.methods, args.repeats, args.time_limit)
+    location = Path(args.results)
+    t0 = time.perf_counter()
+    counts = run_grid(cells, location, workers=args.workers, scheduler=args.scheduler, fresh=args.fresh)
+    print(f"run-all: {counts['ran']} cells run, {counts['skipped']} already in {location} with the current "
+          f"code, library and solver" + (f", {counts['by_others']} run by another runner" if counts["by_others"]
+                                         else "") + f" ({time.perf_counter() - t0:.0f} s)")
+    if not args.no_report:
+        from .report import write_report
+
+        print(f"report written to {write_report(location)}")
+    return 0
 
 
 def cmd_report(args) -> int:
     from .report import write_report
 
-    path = write_report(Path(args.results), Path(args.out) if args.out else None, args.code_version)
+    path = write_report(Path(args.results), Path(args.out) if args.out else None,
+                        update_readme=False if args.no_readme else None)
     print(f"report written to {path}")
     return 0
 
 
 def cmd_regress(args) -> int:
-    from .runner import regress_cli
+    import tempfile
 
-    return regress_cli(args)
+    from .records import Results
+    from .regress import compare
+    from .runner import expand, load_grid, run_grid
+
+    if args.factor <= 1:
+        raise InputError(f"--factor must be > 1, got {args.factor}")
+    baseline_path = Path(args.baseline)
+    if not args.write_baseline:
+        baseline = Results.load(baseline_path).frame  # a bad baseline fails before any run
+    if args.candidate:
+        candidate = Results.load(args.candidate).frame
+    else:
+        work = Path(tempfile.mkdtemp(prefix="paamp-regress-")) / "records"
+        run_grid(expand(load_grid("quick")), work, workers=1)
+        candidate = Results.load(work).frame
+    if args.write_baseline:
+        Results(candidate).export(baseline_path, "csv")
+        print(f"baseline written to {baseline_path} ({len(candidate)} records)")
+        return 0
+    bad = compare(baseline, candidate, args.factor)
+    print(f"calibration LP: baseline {baseline['calibration_ms'].median():.4f} ms, this run "
+          f"{candidate['calibration_ms'].median():.4f} ms; factor {args.factor:g}")
+    if len(bad):
+        print("REGRESSIONS:")
+        print(bad.to_string(index=False))
+        return 1
+    print(f"no regression in {candidate['key'].nunique()} cells")
+    return 0
+
+
+def cmd_results(args) -> int:
+    from .records import Results
+
+    results = Results.load(args.results)
+    if not args.all:
+        results = results.current()
+    if args.out:
+        out = Path(args.out)
+        if out.is_dir() or not out.parent.is_dir():
+            raise InputError(f"--out {out}: give a file name in an existing folder")
+    text = results.export(args.out, args.format)
+    if text is not None:
+        sys.stdout.write(text)
+    else:
+        print(f"{len(results)} records written to {args.out}", file=sys.stderr)
+    return 0
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown beside each flag; descriptions kept as written."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m paamp_bench",
-                description="PAAMP benchmark: polytope libraries, sequence-then-solve, MILPs, branch-and-bound.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = _Parser(prog="python -m paamp_bench", formatter_class=_Help,
+                description="PAAMP benchmark: polytope libraries, sequence-then-solve, MILPs, branch-and-bound.",
+                epilog="Exit codes: 0 ok; 1 solve not solved, or regress found a regression; 2 bad input; "
+                       "3 internal error. `python -m paamp_bench COMMAND --help` for each command.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    s = sub.add_parser("systems", help="print Table I (the eight systems)")
-    s.add_argument("--json", action="store_true")
-    s.set_defaults(func=cmd_systems)
+    def command(name: str, text: str, func, **kw) -> argparse.ArgumentParser:
+        s = sub.add_parser(name, help=text, description=text, formatter_class=_Help, **kw)
+        s.set_defaults(func=func)
+        return s
 
-    s = sub.add_parser("methods", help="list the registered formulations")
-    s.add_argument("--json", action="store_true")
-    s.set_defaults(func=cmd_methods)
+    s = command("systems", "print Table I (the eight systems)", cmd_systems)
+    s.add_argument("--json", action="store_true", help="JSON: the `system` objects of the solution JSON")
 
-    s = sub.add_parser("decompose", help="build a system's certified polytope library")
-    s.add_argument("--system", required=True, type=_system_arg)
-    s.add_argument("--method", default="paper", choices=["paper", "certified-band"])
-    s.add_argument("--seed", default=0, type=int)
-    s.add_argument("--out", help="output .npz (default results/libraries/system-K.npz)")
-    s.add_argument("--workers", type=_positive_int("--workers"), default=None)
-    s.set_defaults(func=cmd_decompose)
+    s = command("methods", "list the registered methods with their options", cmd_methods)
+    s.add_argument("--json", action="store_true", help="JSON: name, description, solver, option schemas")
 
-    s = sub.add_parser("library-stats", help="statistics of a library")
-    s.add_argument("--system", required=True, type=_system_arg)
-    s.add_argument("--library")
-    s.add_argument("--samples", type=_positive_int("--samples"), default=200_000)
-    s.add_argument("--json", action="store_true")
-    s.set_defaults(func=cmd_library_stats)
+    s = command("decompose", "build a system's certified polytope library (and its facts file)", cmd_decompose)
+    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--method", default="paper", choices=["paper", "certified-band"], help="decomposition")
+    s.add_argument("--seed", default=0, type=int, help="random seed (the build is deterministic given it)")
+    s.add_argument("--out", help="output .npz (default: results/libraries/system-K.npz)")
+    s.add_argument("--force", action="store_true", help="replace an existing library file")
+    s.add_argument("--workers", type=_positive_int("--workers"), default=None,
+                   help="processes (default: all cores)")
 
-    s = sub.add_parser("solve", help="solve one swing-up query and print the solution")
-    s.add_argument("--system", required=True, type=_system_arg)
-    s.add_argument("--method", default="sts")
-    s.add_argument("--lmax", type=_finite_float("--lmax"), help="sts: heuristic l_max (default 9)")
-    s.add_argument("--max-candidates", type=_positive_int("--max-candidates"))
-    s.add_argument("--max-segments", type=_positive_int("--max-segments"))
+    s = command("library-stats", "statistics of a library: size, rows, coverage of W_d, boundary sets",
+                cmd_library_stats)
+    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
+    s.add_argument("--samples", type=_positive_int("--samples"), default=200_000,
+                   help="uniform domain-box points for the coverage estimate")
+    s.add_argument("--json", action="store_true", help="JSON instead of a table")
+    s.add_argument("--save", action="store_true",
+                   help="write the library's facts file (statistics, X_0/X_f polygons) that the report reads")
+
+    s = command("solve", "solve one query and print the solution (exit 1 unless solved)", cmd_solve,
+                epilog="Method options (--option KEY=VALUE, JSON values):\n" + methods_help())
+    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--method", default="sts", help="a registered method (see `methods`)")
+    s.add_argument("--lmax", type=_finite_float("--lmax"), help="sts: heuristic l_max (same as --option lmax=)")
+    s.add_argument("--max-candidates", type=_positive_int("--max-candidates"),
+                   help="sts: stop after this many candidate sequences")
+    s.add_argument("--max-segments", type=_positive_int("--max-segments"),
+                   help="sts: longest walk in segments (--option max_segments=)")
     s.add_argument("--max-horizon", dest="lmax_horizon", type=_positive_int("--max-horizon"),
-                   help="MILP/bnb: largest horizon l tried")
+                   help="MILPs, bnb: largest horizon l tried, in segments (--option max_horizon=)")
     s.add_argument("--precondition", action="store_true", help="sts: runtime pre-condition on partial walks")
     s.add_argument("--no-prune", action="store_true", help="sts: keep edges below the mean volume")
-    s.add_argument("--time-limit", type=_finite_float("--time-limit"), default=60.0)
-    s.add_argument("--x0", nargs=2, type=_finite_float("--x0"), default=list(X0_DEFAULT), metavar=("Q", "QD"))
-    s.add_argument("--xf", nargs=2, type=_finite_float("--xf"), default=list(XF_DEFAULT), metavar=("Q", "QD"))
-    s.add_argument("--library")
-    s.add_argument("--option", action="append", metavar="KEY=VALUE", help="method option (repeatable)")
-    s.add_argument("--dense-check", action="store_true", help="report the dense-time torque excess")
-    s.add_argument("--json", action="store_true")
-    s.set_defaults(func=cmd_solve)
+    s.add_argument("--time-limit", type=_finite_float("--time-limit"), default=60.0,
+                   help="seconds of solve time (the MILPs' budget for t_solve)")
+    s.add_argument("--x0", nargs=2, type=_finite_float("--x0"), default=list(X0_DEFAULT), metavar=("Q", "QD"),
+                   help="start state (rad, rad/s)")
+    s.add_argument("--xf", nargs=2, type=_finite_float("--xf"), default=list(XF_DEFAULT), metavar=("Q", "QD"),
+                   help="goal state (rad, rad/s)")
+    s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
+    s.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="method option, value in JSON (true, 9, \"log\"); repeatable")
+    s.add_argument("--dense-check", action="store_true", help="report the torque excess between the samples")
+    s.add_argument("--json", action="store_true", help="print the solution JSON (docs/formats.md)")
 
-    s = sub.add_parser("run-all", help="run the benchmark grid and write the report")
-    _grid_args(s)
-    s.set_defaults(func=cmd_run_all)
-
-    s = sub.add_parser("report", help="write results/REPORT.md and plots from results/runs.csv")
-    s.add_argument("--results", default="results/runs.csv")
-    s.add_argument("--out")
-    s.add_argument("--code-version", default="current",
-                   help="current (default), latest, or a code-version hash: rows of other versions are ignored")
-    s.set_defaults(func=cmd_report)
-
-    s = sub.add_parser("regress", help="rerun the quick grid and compare with a baseline")
-    s.add_argument("--baseline", default="results/baseline.csv")
-    s.add_argument("--candidate", help="compare this CSV instead of running the grid")
-    s.add_argument("--factor", type=_finite_float("--factor"), default=3.0)
-    s.add_argument("--write-baseline", action="store_true")
-    s.set_defaults(func=cmd_regress)
-    return p
-
-
-def _grid_args(s: argparse.ArgumentParser) -> None:
-    s.add_argument("--quick", action="store_true", help="the small CI grid")
-    s.add_argument("--config", help="a JSON grid of the same shape as runner.PAPER_GRID")
-    s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")])
-    s.add_argument("--methods", type=lambda t: t.split(","))
-    s.add_argument("--repeats", type=_positive_int("--repeats"))
-    s.add_argument("--time-limit", type=_finite_float("--time-limit"))
-    s.add_argument("--results", default="results/runs.csv")
+    s = command("run-all", "run the benchmark grid into result records, then write the report", cmd_run_all)
+    s.add_argument("--grid", default="paper",
+                   help="a grid name (grids/NAME.json: paper, quick) or a JSON grid file")
+    s.add_argument("--quick", action="store_true", help="the small CI grid (same as --grid quick)")
+    s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")],
+                   help="only these systems, comma-separated (e.g. 3,8)")
+    s.add_argument("--methods", type=lambda t: t.split(","), help="only these methods, comma-separated")
+    s.add_argument("--repeats", type=_positive_int("--repeats"), help="repeats per cell (default: the grid's)")
+    s.add_argument("--time-limit", type=_finite_float("--time-limit"),
+                   help="seconds per cell, for every cell (default: the grid's); part of each cell's key")
+    s.add_argument("--results", default="results/records", help="results folder: one JSON record per cell")
+    s.add_argument("--fresh", action="store_true",
+                   help="re-measure every cell, replacing records of the same code (default: reuse them)")
     s.add_argument("--workers", type=_positive_int("--workers"), default=2,
-                   help="cells run at once, one per core (default 2: this machine's cores)")
-    s.add_argument("--scheduler", help="Dask scheduler address (optional dependency)")
-    s.add_argument("--no-report", action="store_true")
+                   help="cells run at once, one per core")
+    s.add_argument("--scheduler", help="Dask scheduler address (optional dependency paamp-bench[dask])")
+    s.add_argument("--no-report", action="store_true", help="do not write the report afterwards")
+
+    s = command("report", "write REPORT.md and plots from the current records (and README's results section)",
+                cmd_report)
+    s.add_argument("--results", default="results/records", help="results folder or exported file")
+    s.add_argument("--out", help="report path (default: REPORT.md beside the results folder)")
+    s.add_argument("--no-readme", action="store_true", help="leave README.md alone")
+
+    s = command("regress", "run the quick grid (or read --candidate) and compare it with a baseline", cmd_regress)
+    s.add_argument("--baseline", default="results/baseline.csv", help="baseline: exported records or a folder")
+    s.add_argument("--candidate", help="compare these records (folder or export) instead of running the grid")
+    s.add_argument("--factor", type=_finite_float("--factor"), default=3.0,
+                   help="allowed growth of the calibration-normalised median solve time")
+    s.add_argument("--write-baseline", action="store_true", help="write the candidate as the new baseline")
+
+    s = command("results", "export the result records as one table", cmd_results)
+    s.add_argument("--results", default="results/records", help="results folder or exported file")
+    s.add_argument("--format", default="csv", choices=["csv", "json", "parquet"],
+                   help="parquet needs paamp-bench[parquet]")
+    s.add_argument("--out", help="output file (default: standard output; required for parquet)")
+    s.add_argument("--all", action="store_true",
+                   help="every record, also those of older code or libraries (default: current ones only)")
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
         return int(args.func(args) or 0)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)

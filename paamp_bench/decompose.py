@@ -1,4 +1,4 @@
-"""Decomposition: System -> PolytopeLibrary (paper Sec. V-B, DESIGN.md section 5).
+"""Decomposition: System -> PolytopeLibrary (paper Sec. V-B; certificate: docs/formats.md, "The certificate").
 
 Seeds. Each seed is an omega fitted to a free-fall (u = 0) trajectory
 (`SegmentModel.fit_free_fall`) started from a grid state (q0, qd0) with
@@ -38,6 +38,7 @@ import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -265,3 +266,19 @@ def decompose(system: System | int, method: str = "paper", seed: int = 0,
         certificates=np.array([r["certificate"] for r in kept]),
         band_slopes=np.array([r["slopes"] for r in kept]),
     )
+
+
+def write_library_facts(library: PolytopeLibrary, samples: int = 100_000) -> Path:
+    """Store, beside the library file, the facts the report shows: its statistics (coverage of W_d
+    from `samples` uniform box points, rows, boundary sets) and the X_0/X_f polygons of every polytope.
+    The report reads them and never recomputes (it solves nothing)."""
+    from .graph import mode_graph
+    from .library import library_stats, write_facts
+
+    stats = library_stats(library, samples=samples).iloc[0].to_dict()
+    graph = mode_graph(library)
+    facts = {"stats": {k: (v.item() if hasattr(v, "item") else v) for k, v in stats.items()},
+             "coverage_samples": int(samples),
+             "X0": [np.round(p, 5).tolist() for p in graph.X0], "Xf": [np.round(p, 5).tolist() for p in graph.Xf],
+             "graph_edges": int(len(graph.edges))}
+    return write_facts(library, facts)

@@ -1,6 +1,6 @@
 """The polytope library: the one artifact every formulation is compiled from.
 
-File format (DESIGN.md section 3), one `.npz` per library, read with
+File format (docs/formats.md, section Library file format), one `.npz` per library, read with
 `numpy.load(path, allow_pickle=False)`:
 
 - `A` float64 (total_rows, n), `b` float64 (total_rows,): all polytopes' rows;
@@ -14,6 +14,9 @@ File format (DESIGN.md section 3), one `.npz` per library, read with
 
 Loading checks the hashes, shapes, finiteness and that the file is for the
 system asked; each failure is a LibraryError naming the file.
+
+Beside each library, `<name>.facts.json` holds the facts computed once at decompose
+time (statistics, the X_0/X_f polygons) for the report, tied to the library's sha256.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
+import re
 import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -30,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .errors import LibraryError
+from .errors import InputError, LibraryError
+from .fsutil import atomic_write
 from .systems import System, get_system
 
 FORMAT_VERSION = 1
@@ -41,6 +45,45 @@ LIBRARY_DIR = Path(__file__).resolve().parent.parent / "results" / "libraries"
 
 def default_library_path(system_id: int) -> Path:
     return LIBRARY_DIR / f"system-{system_id}.npz"
+
+
+def library_path(system_id: int, role: str = "default") -> Path:
+    """The committed library of a role: `default` is system-K.npz, any other is system-K-<role>.npz."""
+    if not isinstance(role, str) or not re.fullmatch(r"[a-z0-9][a-z0-9-]*", role):
+        raise InputError(f"library role {role!r}: use lower-case letters, digits and dashes (e.g. certified-band)")
+    return default_library_path(system_id) if role == "default" else LIBRARY_DIR / f"system-{system_id}-{role}.npz"
+
+
+def library_sha256(path: str | os.PathLike) -> str:
+    """The content hash a library file declares (checked in full by load_library)."""
+    path = Path(path)
+    if not path.is_file():
+        raise LibraryError(f"{path}: library file not found")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return str(json.loads(str(data["meta"][()]))["sha256"])
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError) as exc:
+        raise LibraryError(f"{path}: unreadable library file ({type(exc).__name__}: {exc})") from None
+
+
+def facts_path(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    return path.with_name(path.stem + ".facts.json")
+
+
+def read_facts(path: str | os.PathLike) -> dict | None:
+    """The stored facts of a library file, or None when missing or not of this library's content."""
+    try:
+        facts = json.loads(facts_path(path).read_text())
+        return facts if facts.get("sha256") == library_sha256(path) else None
+    except (OSError, ValueError, LibraryError):
+        return None
+
+
+def write_facts(library: "PolytopeLibrary", facts: dict) -> Path:
+    out = facts_path(library.path)
+    atomic_write(out, json.dumps(dict(facts, sha256=library.sha256), sort_keys=True) + "\n")
+    return out
 
 
 def _sha256(*arrays: np.ndarray) -> str:
@@ -113,7 +156,6 @@ class PolytopeLibrary:
     def save(self, path: str | os.PathLike) -> Path:
         """Write the .npz atomically (temp file + rename), with hashes in meta."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         extras = self._extras()
         meta = dict(self.meta)
         meta.update(
@@ -125,16 +167,9 @@ class PolytopeLibrary:
             extras_sha256=_sha256(*[extras[k] for k in sorted(extras)]),
             extras=sorted(extras),
         )
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-        os.close(fd)
-        try:
-            np.savez_compressed(tmp, A=self.A, b=self.b, row_start=self.row_start,
-                                meta=np.array(json.dumps(meta, sort_keys=True)), **extras)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        atomic_write(path, lambda f: np.savez_compressed(f, A=self.A, b=self.b, row_start=self.row_start,
+                                                         meta=np.array(json.dumps(meta, sort_keys=True)),
+                                                         **extras))
         self.meta = meta
         self.path = path
         return path

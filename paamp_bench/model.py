@@ -1,4 +1,4 @@
-"""The pendulum and the Bezier-parameterised trajectory segment (DESIGN.md section 1).
+"""The pendulum and the Bezier-parameterised trajectory segment (docs/formats.md, "The pendulum and one segment").
 
 A segment of duration T is parameterised by omega = [q0, c_0, ..., c_{N}],
 N = n - 2, with

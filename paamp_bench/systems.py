@@ -75,7 +75,7 @@ class System:
         return self.segment.max_abs_torque(omega) <= self.u_max + tol
 
     def to_json(self) -> dict:
-        """The `system` object of the solution JSON (DESIGN.md section 4)."""
+        """The `system` object of the solution JSON (docs/formats.md, "Solution JSON")."""
         return {
             "id": self.id,
             "n": self.n,

@@ -1,4 +1,5 @@
-"""Independent verification of a planned trajectory (DESIGN.md section 2; issue "trust").
+"""Independent verification of a planned trajectory (issue "trust"; the `verification` object of
+docs/formats.md, "Solution JSON").
 
 A plan (sequence pi, omegas) on a library passes when, within the stated
 tolerances,

@@ -1,4 +1,4 @@
-"""The segment model: H(t), qdd, torque, free fall, ODE replay (DESIGN.md section 1)."""
+"""The segment model: H(t), qdd, torque, free fall, ODE replay (docs/formats.md, "The pendulum and one segment")."""
 
 import numpy as np
 import pytest
