@@ -157,6 +157,9 @@ class Formulation(ABC):
     solver: ClassVar[str] = ""
     options: ClassVar[tuple[Option, ...]] = ()
 
+    def __init__(self) -> None:
+        self._compiled: dict = {}  # library sha256 -> (library, FormulationBuilder)
+
     @classmethod
     def resolve_options(cls, given: dict) -> dict:
         """Every declared option, parsed strictly, defaults filled in; unknown names refused."""
@@ -191,7 +194,7 @@ class Formulation(ABC):
         """
         from paamp_bench.builder import FormulationBuilder
 
-        cache = self.__dict__.setdefault("_compiled", {})
+        cache = self._compiled
         if library.sha256 not in cache or cache[library.sha256][0] is not library:
             cache[library.sha256] = (library, FormulationBuilder(library))
         return cache[library.sha256][1]

@@ -89,10 +89,10 @@ class GdpFormulation(MilpFormulation):
 
         return f"pyomo {pyomo.__version__} + highspy"
 
-    def solve_arrays(self, model, time_limit):  # the sweep hands us the builder's arrays; we rebuild in Pyomo
+    def solve_arrays(self, model, time_limit, problem):  # the sweep hands us the builder's arrays; we rebuild
         import pyomo.environ as pyo
 
-        lib, l, x0, xf = self._context(model)
+        lib, l, x0, xf = problem.library, int(model.info["l"]), problem.x0, problem.xf
         bc = Stopwatch()
         pm = gdp_model(lib, l, x0, xf, model.info.get("objective", "feasibility"),
                        bounds=self.compiled(lib).union_box)
@@ -126,14 +126,6 @@ class GdpFormulation(MilpFormulation):
         if "limit" in tc.lower():
             return HorizonOutcome(status="timeout", t_solve_ms=t, load_ms=load_ms)
         return HorizonOutcome(status="error", t_solve_ms=t, load_ms=load_ms, message=f"Pyomo: {tc}")
-
-    def solve(self, problem):
-        self._problem = problem
-        return super().solve(problem)
-
-    def _context(self, model):
-        p = self._problem
-        return p.library, int(model.info["l"]), p.x0, p.xf
 
 
 @register

@@ -27,6 +27,7 @@ support_rows (big-M only, default true: the aggregated support rows of
 from __future__ import annotations
 
 from abc import abstractmethod
+from dataclasses import dataclass
 
 import highspy
 import numpy as np
@@ -43,8 +44,19 @@ OBJECTIVE = Option("objective", "str", "feasibility",
 SUPPORT_ROWS = Option("support_rows", "bool", True, "big-M: add the aggregated support rows (false: textbook)")
 
 
-class HorizonOutcome(dict):
-    """status in {feasible, infeasible, timeout, error}, t_solve_ms, nodes, x (solution), message."""
+@dataclass
+class HorizonOutcome:
+    """One horizon's solve: status in {feasible, infeasible, timeout, error}, the solver's time, its model load
+    time, nodes (where the backend reports them), the solution x (feasible only), whether its objective is
+    proved optimal, and the backend's message."""
+
+    status: str
+    t_solve_ms: float
+    load_ms: float = 0.0
+    nodes: int | None = None
+    x: np.ndarray | None = None
+    proved_optimal: bool = True
+    message: str = ""
 
 
 class MilpFormulation(Formulation):
@@ -55,8 +67,31 @@ class MilpFormulation(Formulation):
     options = (MAX_HORIZON, OBJECTIVE)  # big-M forms of the builder add SUPPORT_ROWS (see _make)
 
     @abstractmethod
-    def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
+    def solve_arrays(self, model: ModelArrays, time_limit: float, problem: Problem) -> HorizonOutcome:
         """Solve one horizon's model within time_limit seconds."""
+
+    def solve_horizon(self, build, objective: str, remaining: float, problem: Problem) -> tuple[HorizonOutcome, ...]:
+        """(outcome, model, build ms) of one horizon: the feasibility solve, then the objective at the first
+        feasible l (a shorter horizon is only a feasibility question)."""
+        bc = Stopwatch()
+        model = build("feasibility")
+        build_ms = bc.ms
+        out = self.solve_arrays(model, remaining, problem)
+        if out.status != "feasible" or objective == "feasibility":
+            return out, model, build_ms
+        first = out
+        bc = Stopwatch()
+        model = build(objective)
+        build_ms += bc.ms
+        out = self.solve_arrays(model, max(remaining - first.t_solve_ms / 1e3, 1e-3), problem)
+        out.t_solve_ms += first.t_solve_ms
+        out.load_ms += first.load_ms
+        if first.nodes is not None:
+            out.nodes = first.nodes + (out.nodes or 0)
+        if out.status != "feasible":  # the feasible point of the first solve still stands, unproved
+            first.proved_optimal, first.t_solve_ms, first.load_ms = False, out.t_solve_ms, out.load_ms
+            out = first
+        return out, model, build_ms
 
     def solve(self, problem: Problem):
         opts = self.resolve_options(problem.options)
@@ -70,50 +105,32 @@ class MilpFormulation(Formulation):
         total_solve = 0.0
         # the limit is a budget for t_solve (the solvers' time), the quantity that is compared; model
         # builds are apart, so a slow builder (Pyomo) does not eat its solver's budget
-        status, message, sol, size = "not_found", "", None, {}
+        status, message, solution, size = "not_found", "", None, {}
         for l in range(1, opts["max_horizon"] + 1):
             remaining = problem.time_limit - total_solve / 1e3
             if remaining <= 0:
                 status = "timeout"
                 message = f"solve-time budget {problem.time_limit:g} s spent before horizon l = {l}"
                 break
-            def build(objective: str) -> ModelArrays:
+
+            def build(objective: str, l=l) -> ModelArrays:
                 return builder.milp(l, problem.x0, problem.xf, self.form, predecessors=pred,
                                     objective=objective, support_rows=opts.get("support_rows", False))
 
-            bc = Stopwatch()
-            model = build("feasibility")
-            build_ms = bc.ms
-            out = self.solve_arrays(model, remaining)
-            # a shorter horizon is only a feasibility question; the objective matters at the first feasible l
-            if out["status"] == "feasible" and opts["objective"] != "feasibility":
-                first = out
-                bc = Stopwatch()
-                model = build(opts["objective"])
-                build_ms += bc.ms
-                out = self.solve_arrays(model, max(remaining - first["t_solve_ms"] / 1e3, 1e-3))
-                out["t_solve_ms"] += first["t_solve_ms"]
-                out["load_ms"] = out.get("load_ms", 0.0) + first.get("load_ms", 0.0)
-                if first.get("nodes") is not None:
-                    out["nodes"] = first["nodes"] + (out.get("nodes") or 0)
-                if out["status"] != "feasible":  # the feasible point of the first solve still stands
-                    first.update(proved_optimal=False, t_solve_ms=out["t_solve_ms"], load_ms=out["load_ms"])
-                    out = first
-            t_build += build_ms + out.get("load_ms", 0.0)
-            total_solve += out["t_solve_ms"]
+            out, model, build_ms = self.solve_horizon(build, opts["objective"], remaining, problem)
+            t_build += build_ms + out.load_ms
+            total_solve += out.t_solve_ms
             size = model.shape
-            per_horizon.append({"l": l, "status": out["status"], "t_solve_ms": out["t_solve_ms"],
-                                "t_build_ms": build_ms + out.get("load_ms", 0.0), "nodes": out.get("nodes"),
-                                **model.shape})
-            if out["status"] == "feasible":
-                status, sol = "solved", (l, model, out["x"], out.get("proved_optimal", True))
+            per_horizon.append({"l": l, "status": out.status, "t_solve_ms": out.t_solve_ms,
+                                "t_build_ms": build_ms + out.load_ms, "nodes": out.nodes, **model.shape})
+            if out.status == "feasible":
+                status, solution = "solved", (l, model, out)
                 break
-            if out["status"] == "infeasible":
+            if out.status == "infeasible":
                 continue
-            status = "timeout" if out["status"] == "timeout" else "error"
+            status = "timeout" if out.status == "timeout" else "error"
             proved = f"; infeasible proved for l <= {l - 1}" if l > 1 else ""
-            message = (f"horizon l = {l}: {out['status']}" + (f" ({out['message']})" if out.get("message") else "")
-                       + proved)
+            message = f"horizon l = {l}: {out.status}" + (f" ({out.message})" if out.message else "") + proved
             break
         else:
             status = "infeasible"
@@ -122,31 +139,36 @@ class MilpFormulation(Formulation):
         res = self.base_result(problem, status, settings, t_solve_ms=total_solve, t_build_ms=t_build,
                                nodes=int(sum(nodes)) if nodes else None, message=message,
                                per_horizon=per_horizon, model_size=size)
-        if status == "solved":
-            l, model, x, _ = sol
-            z = x[model.z_cols]
-            res.sequence = [int(i) for i in z.argmax(axis=1)]
-            res.omegas = x[model.omega_cols].tolist()
-            res.l = l
-            res.lT = l * float(problem.library.system.T)
-            if opts["objective"] == "effort":
-                # at a proved optimum every e_sk is tight, so the solver's value must be the plan's effort
-                res.objective = float(model.c @ x) if sol[3] else effort(res.omegas)
-                if not np.isclose(res.objective, effort(res.omegas), rtol=1e-6, atol=1e-6):
-                    res.status = "error"
-                    res.message = (f"objective {res.objective:.9g} is not the plan's effort "
-                                   f"{effort(res.omegas):.9g}: the linearisation is wrong")
-                elif not sol[3]:
-                    res.message = "effort objective: best plan found, optimality not proved within the time limit"
-            if np.any(np.abs(z.max(axis=1) - 1) > 1e-5):
-                res.message = "binary values not integral to 1e-5"
+        if solution is not None:
+            self.read_solution(res, *solution, opts["objective"], problem)
         return res
+
+    @staticmethod
+    def read_solution(res, l: int, model: ModelArrays, out: HorizonOutcome, objective: str, problem: Problem) -> None:
+        """The plan from the solution vector; for the effort objective, the solver's value checked against it."""
+        x = out.x
+        z = x[model.z_cols]
+        res.sequence = [int(i) for i in z.argmax(axis=1)]
+        res.omegas = x[model.omega_cols].tolist()
+        res.l = l
+        res.lT = l * float(problem.library.system.T)
+        if objective == "effort":
+            # at a proved optimum every e_sk is tight, so the solver's value must be the plan's effort
+            res.objective = float(model.c @ x) if out.proved_optimal else effort(res.omegas)
+            if not np.isclose(res.objective, effort(res.omegas), rtol=1e-6, atol=1e-6):
+                res.status = "error"
+                res.message = (f"objective {res.objective:.9g} is not the plan's effort "
+                               f"{effort(res.omegas):.9g}: the linearisation is wrong")
+            elif not out.proved_optimal:
+                res.message = "effort objective: best plan found, optimality not proved within the time limit"
+        if np.any(np.abs(z.max(axis=1) - 1) > 1e-5):
+            res.message = "binary values not integral to 1e-5"
 
 
 class HighsMilp(MilpFormulation):
     solver = "highs"
 
-    def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
+    def solve_arrays(self, model: ModelArrays, time_limit: float, problem: Problem) -> HorizonOutcome:
         h = new_highs()
         h.setOptionValue("time_limit", float(time_limit))
         h.setOptionValue("mip_rel_gap", 0.0)
@@ -181,7 +203,7 @@ class OrtoolsMilp(MilpFormulation):
 
         return f"ortools {ortools.__version__} ({self.backend} bundled)"
 
-    def solve_arrays(self, model: ModelArrays, time_limit: float) -> HorizonOutcome:
+    def solve_arrays(self, model: ModelArrays, time_limit: float, problem: Problem) -> HorizonOutcome:
         from ortools.linear_solver.python import model_builder as mb
 
         lc = Stopwatch()

@@ -46,6 +46,10 @@ class SequenceThenSolve(Formulation):
         Option("presolve", "str", "off", "HiGHS presolve for the sequence LP", choices=("on", "off")),
     )
 
+    def __init__(self) -> None:
+        super().__init__()
+        self._lps: dict = {}  # (library sha256, presolve) -> the reused SequenceLP
+
     @classmethod
     def check_options(cls, opts: dict) -> None:
         if opts["lmax"] < opts["lmin"]:
@@ -58,7 +62,7 @@ class SequenceThenSolve(Formulation):
         graph = problem.graph
         builder = self.compiled(problem.library)
         # one reused Highs object per (library, presolve setting): created once, like the compile
-        lps = self.__dict__.setdefault("_lps", {})
+        lps = self._lps
         key = (problem.library.sha256, opts["presolve"])
         if key not in lps or lps[key].builder is not builder:
             lps[key] = SequenceLP(builder, opts["presolve"])

@@ -210,7 +210,7 @@ def cmd_run_all(args) -> int:
 
     grid = load_grid("quick" if args.quick else args.grid)
     cells = expand(grid, args.systems, args.methods, args.repeats, args.time_limit)
-    location = Path(args.results)
+    location = _records(args)
     t0 = time.perf_counter()
     counts = run_grid(cells, location, workers=args.workers, scheduler=args.scheduler, fresh=args.fresh)
     print(f"run-all: {counts['ran']} cells run, {counts['skipped']} already in {location} with the current "
@@ -226,7 +226,7 @@ def cmd_run_all(args) -> int:
 def cmd_report(args) -> int:
     from .report import write_report
 
-    path = write_report(Path(args.results), Path(args.out) if args.out else None,
+    path = write_report(_records(args), Path(args.out) if args.out else None,
                         update_readme=False if args.no_readme else None)
     print(f"report written to {path}")
     return 0
@@ -241,7 +241,9 @@ def cmd_regress(args) -> int:
 
     if args.factor <= 1:
         raise InputError(f"--factor must be > 1, got {args.factor}")
-    baseline_path = Path(args.baseline)
+    from .runner import RESULTS
+
+    baseline_path = Path(args.baseline) if args.baseline else RESULTS / "baseline.csv"
     if not args.write_baseline:
         baseline = Results.load(baseline_path).frame  # a bad baseline fails before any run
     if args.candidate:
@@ -265,10 +267,19 @@ def cmd_regress(args) -> int:
     return 0
 
 
+def _records(args) -> Path:
+    """--results, or the repository's results/records wherever the command is run from."""
+    from .runner import DEFAULT_RECORDS
+
+    return Path(args.results) if args.results else DEFAULT_RECORDS
+
+
 def cmd_results(args) -> int:
     from .records import Results
 
-    results = Results.load(args.results)
+    if args.format == "parquet" and not args.out:
+        raise InputError("--format parquet needs --out FILE")
+    results = Results.load(_records(args))
     if not args.all:
         results = results.current()
     if args.out:
@@ -359,7 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--repeats", type=_positive_int("--repeats"), help="repeats per cell (default: the grid's)")
     s.add_argument("--time-limit", type=_finite_float("--time-limit"),
                    help="seconds per cell, for every cell (default: the grid's); part of each cell's key")
-    s.add_argument("--results", default="results/records", help="results folder: one JSON record per cell")
+    s.add_argument("--results", help="results folder, one JSON record per (cell, repeat) (default: results/records)")
     s.add_argument("--fresh", action="store_true",
                    help="re-measure every cell, replacing records of the same code (default: reuse them)")
     s.add_argument("--workers", type=_positive_int("--workers"), default=2,
@@ -369,19 +380,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("report", "write REPORT.md and plots from the current records (and README's results section)",
                 cmd_report)
-    s.add_argument("--results", default="results/records", help="results folder or exported file")
+    s.add_argument("--results", help="results folder or exported file (default: results/records)")
     s.add_argument("--out", help="report path (default: REPORT.md beside the results folder)")
     s.add_argument("--no-readme", action="store_true", help="leave README.md alone")
 
     s = command("regress", "run the quick grid (or read --candidate) and compare it with a baseline", cmd_regress)
-    s.add_argument("--baseline", default="results/baseline.csv", help="baseline: exported records or a folder")
+    s.add_argument("--baseline", help="baseline: exported records or a folder (default: results/baseline.csv)")
     s.add_argument("--candidate", help="compare these records (folder or export) instead of running the grid")
     s.add_argument("--factor", type=_finite_float("--factor"), default=3.0,
                    help="allowed growth of the calibration-normalised median solve time")
     s.add_argument("--write-baseline", action="store_true", help="write the candidate as the new baseline")
 
     s = command("results", "export the result records as one table", cmd_results)
-    s.add_argument("--results", default="results/records", help="results folder or exported file")
+    s.add_argument("--results", help="results folder or exported file (default: results/records)")
     s.add_argument("--format", default="csv", choices=["csv", "json", "parquet"],
                    help="parquet needs paamp-bench[parquet]")
     s.add_argument("--out", help="output file (default: standard output; required for parquet)")

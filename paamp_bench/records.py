@@ -30,6 +30,7 @@ from .errors import InputError
 from .fsutil import atomic_write
 
 ROOT = Path(__file__).resolve().parent.parent
+CODE_ROOT = ROOT  # where code files are hashed from (tests point it at a copy to edit)
 RECORD_SCHEMA = 1
 STATUSES = ("solved", "infeasible", "not_found", "timeout", "error")
 
@@ -133,6 +134,9 @@ class CellKey:
     @property
     def digest(self) -> str:
         return _digest(self.to_json())
+
+    def __hash__(self) -> int:  # options is a dict: hash the canonical form
+        return hash(self.digest)
 
     @property
     def label(self) -> str:
@@ -255,7 +259,7 @@ def hash_files(files: typing.Iterable[str]) -> str:
     """sha256 over the named files (path and bytes, in sorted order); a missing file hashes as 'missing'."""
     h = hashlib.sha256()
     for rel in sorted(files):
-        path = ROOT / rel
+        path = CODE_ROOT / rel
         h.update(rel.encode())
         h.update(path.read_bytes() if path.is_file() else b"missing")
     return h.hexdigest()[:16]

@@ -301,8 +301,10 @@ def _save(fig, path: Path) -> Path:
 def _paper_plans(cells: pd.DataFrame):
     """(system, omegas (l, n)) of sts in the paper's configuration on the default library, by system."""
     c = _default(cells)
-    for _, r in c[(c.method == "sts") & (c.variant_label == "default") & c.solved].sort_values("system").iterrows():
-        yield SYSTEMS[int(r.system)], np.asarray(r.omegas, dtype=float)
+    sts = c[(c.method == "sts") & (c.variant_label == "default")]
+    for _, r in sts.sort_values("system").iterrows():
+        if isinstance(r.omegas, list) and r.omegas:  # the first verified plan among the repeats
+            yield SYSTEMS[int(r.system)], np.asarray(r.omegas, dtype=float)
 
 
 def plot_trajectories(cells: pd.DataFrame, out_dir: Path) -> list[Path]:

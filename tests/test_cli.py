@@ -35,7 +35,23 @@ def test_methods_json_lists_registry():
     from formulations import REGISTRY
 
     code, out, _ = run("methods", "--json")
-    assert code == 0 and json.loads(out) == sorted(REGISTRY)
+    assert code == 0 and [m["name"] for m in json.loads(out)] == sorted(REGISTRY)
+
+
+def test_bare_command_prints_help_and_exit_2():
+    code, out, err = run()
+    assert code == 2 and "run-all" in out and "COMMAND" in out
+
+
+def test_every_flag_has_help():
+    from paamp_bench.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    for name, cmd in sub.choices.items():
+        for action in cmd._actions:
+            if action.dest != "help":
+                assert action.help, f"{name} {action.option_strings} has no help text"
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -47,10 +63,18 @@ def test_methods_json_lists_registry():
     (["solve", "--system", "8", "--time-limit", "-3"], "time_limit must be > 0"),
     (["solve", "--system", "8", "--x0", "inf", "0"], "--x0 must be finite"),
     (["solve", "--system", "8", "--x0", "12", "0"], "outside the domain"),
-    (["solve", "--system", "8", "--lmax", "-1"], "lmax must be a positive"),
+    (["solve", "--system", "8", "--lmax", "-1"], "sts option lmax must be a number > 0"),
     (["solve", "--system", "8", "--max-candidates", "0"], "--max-candidates must be a positive integer"),
     (["solve", "--system", "8", "--library", "/nonexistent.npz"], "library file not found"),
     (["decompose", "--system", "0"], "unknown system '0'"),
+    (["decompose", "--system", "8"], "exists (a committed library?); pass --force"),
+    (["decompose", "--system", "8", "--out", "/tmp"], "is a folder"),
+    (["decompose", "--system", "8", "--out", "/nonexistent/dir/x.npz"], "does not exist"),
+    (["decompose", "--system", "8", "--out", "lib.txt"], "ends in .npz"),
+    (["run-all", "--quick", "--results", "/nonexistent/dir/records"], "does not exist"),
+    (["run-all", "--grid", "nope"], "named grids: paper, quick"),
+    (["run-all", "--quick", "--time-limit", "-5"], "time limit (s) must be a positive number"),
+    (["results", "--format", "parquet"], "needs --out"),
     (["frobnicate"], "invalid choice"),
 ])
 def test_bad_input_one_line_exit_2(args, needle, capsys):

@@ -1,99 +1,200 @@
-"""run-all: cells isolated in children, atomic resumable results, regressions detected."""
+"""run-all: cells isolated in children, one record per (cell, repeat), re-run exactly when key or provenance changes."""
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 
-import numpy as np
-import pandas as pd
 import pytest
 
+import paamp_bench.library as library_module
+import paamp_bench.records as records_module
 from formulations import REGISTRY
 from formulations.base import Formulation
 from paamp_bench.cli import main
-from paamp_bench.runner import compare, expand, read_rows, run_grid
+from paamp_bench.records import Record, Results, read_records
+from paamp_bench.regress import compare
+from paamp_bench.runner import expand, load_grid, run_grid
 
 TINY = {"repeats": {"*": 2}, "time_limit": {"*": 30},
         "cells": [{"method": "sts", "systems": [3, 8], "options": {"lmax": 9}},
                   {"method": "bnb", "systems": [3], "options": {}}]}
 
 
+def records_in(folder):
+    return sorted(p.name for p in folder.glob("*.json"))
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    path = tmp_path_factory.mktemp("tiny") / "runs.csv"
+    path = tmp_path_factory.mktemp("tiny") / "records"
     run_grid(expand(TINY), path, workers=1, progress=False)
     return path
 
 
-def test_rows_are_tidy_and_complete(tiny_run):
-    rows = read_rows(tiny_run)
-    assert len(rows) == 6
-    assert {(r["cell_id"], r["repeat"]) for r in rows} == {(c.cell_id, str(c.repeat)) for c in expand(TINY)}
-    for r in rows:
-        assert r["status"] == "solved" and r["verified"] == "True"
-        assert r["code_version"] and r["machine"] and json.loads(r["versions"])["highspy"]
-        assert float(r["calibration_ms"]) > 0
+def test_records_are_complete_typed_and_verified(tiny_run):
+    recs = read_records(tiny_run)
+    assert len(recs) == 6
+    assert {(r.key, r.repeat) for r in recs} == {(c.key, c.repeat) for c in expand(TINY)}
+    for r in recs:
+        assert r.result.status == "solved" and r.result.verification["ok"]
+        assert r.provenance.code_hash and r.provenance.machine and r.provenance.versions["highspy"]
+        assert r.calibration_ms > 0 and r.key.time_limit == 30.0
+        assert r.key.options == REGISTRY[r.key.method].resolve_options({"lmax": 9} if r.key.method == "sts" else {})
+    df = Results.load(tiny_run).frame
+    assert str(df["t_solve_ms"].dtype) == "float64" and str(df["l"].dtype) == "Int64"
+    assert str(df["repeat"].dtype) == "Int64" and df["options"].map(type).eq(dict).all()
+
+
+def test_record_json_round_trip(tiny_run):
+    for path in tiny_run.glob("*.json"):
+        data = json.loads(path.read_text())
+        assert Record.from_json(data).to_json() == data
 
 
 def test_resume_skips_finished_cells(tiny_run):
-    before = read_rows(tiny_run)
+    before = {n: (tiny_run / n).read_bytes() for n in records_in(tiny_run)}
     counts = run_grid(expand(TINY), tiny_run, workers=1, progress=False)
     assert counts["ran"] == 0 and counts["skipped"] == 6
-    assert read_rows(tiny_run) == before
+    assert {n: (tiny_run / n).read_bytes() for n in records_in(tiny_run)} == before
 
 
 def test_k_l_deterministic_across_repeats(tiny_run):
-    df = pd.read_csv(tiny_run)
-    assert (df.groupby("cell_id")[["k", "l", "status"]].nunique(dropna=False) == 1).all().all()
+    cells = records_module.summarise(Results.load(tiny_run).frame)
+    assert cells["stable"].all() and (cells["repeats"] == 2).all()
 
 
-def test_regress_detects_doctored_candidates(tiny_run, tmp_path):
-    base = pd.read_csv(tiny_run)
+def test_time_limit_is_part_of_the_key(tiny_run, tmp_path):
+    work = tmp_path / "records"
+    shutil.copytree(tiny_run, work)
+    counts = run_grid(expand(TINY, time_limit=29.0), work, workers=1, progress=False)
+    assert counts["ran"] == 6 and counts["skipped"] == 0
+    assert len(records_in(work)) == 12
+
+
+def test_a_replaced_library_reruns_its_cells_only(tiny_run, tmp_path, monkeypatch):
+    libs = tmp_path / "libraries"
+    shutil.copytree(library_module.LIBRARY_DIR, libs)
+    monkeypatch.setattr(library_module, "LIBRARY_DIR", libs)
+    work = tmp_path / "records"
+    shutil.copytree(tiny_run, work)
+    assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 0
+    shutil.copy(libs / "system-3-certified-band.npz", libs / "system-3.npz")  # same path, other content
+    counts = run_grid(expand(TINY), work, workers=1, progress=False)
+    assert counts["ran"] == 4  # sts and bnb on system 3, two repeats each; system 8 reused
+    shas = {}
+    for r in read_records(work):
+        shas.setdefault(r.key.system, set()).add(r.provenance.library_sha256)
+    assert len(shas[3]) == 2 and len(shas[8]) == 1
+
+
+def test_editing_one_formulation_reruns_its_cells_only(tiny_run, tmp_path, monkeypatch):
+    code = tmp_path / "code"
+    for pkg in ("paamp_bench", "formulations"):
+        shutil.copytree(records_module.CODE_ROOT / pkg, code / pkg)
+    monkeypatch.setattr(records_module, "CODE_ROOT", code)
+    work = tmp_path / "records"
+    shutil.copytree(tiny_run, work)
+    assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 0
+    with open(code / "formulations" / "bnb.py", "a") as f:
+        f.write("\n# an edit that changes no number\n")
+    counts = run_grid(expand(TINY), work, workers=1, progress=False)
+    assert counts["ran"] == 2 and counts["skipped"] == 4  # bnb's two repeats only
+    with open(code / "paamp_bench" / "report.py", "a") as f:
+        f.write("\n# presentation: changes no record\n")
+    assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 0
+    # regress matches on the key alone: the rerun after the edit passes against the original
+    assert main(["regress", "--baseline", str(tiny_run), "--candidate", str(work)]) == 0
+
+
+def test_regress_detects_doctored_baselines(tiny_run, tmp_path):
+    base = Results.load(tiny_run).frame
     assert compare(base, base, 3.0).empty
-    slow = base.copy()
-    slow.loc[slow.cell_id.str.startswith("s8/sts"), "t_solve_ms"] *= 20
-    slow.loc[slow.cell_id.str.startswith("s8/sts"), "t_solve_ms"] += 5
-    bad = compare(base, slow, 3.0)
-    assert len(bad) == 1 and "t_solve" in bad.iloc[0]["what"]
+    s8 = (base.system == 8) & (base.method == "sts")
+    slow_candidate = base.copy()
+    slow_candidate.loc[s8, "t_solve_ms"] = base.loc[s8, "t_solve_ms"] * 20 + 5
+    bad = compare(base, slow_candidate, 3.0)
+    assert len(bad) == 1 and "t_solve" in bad.iloc[0]["what"] and bad.iloc[0]["cell"].startswith("s8/sts")
     changed = base.copy()
-    changed.loc[changed.cell_id.str.startswith("s3/sts"), "k"] += 1
-    bad = compare(base, changed, 3.0)
-    assert list(bad["what"]) == ["k changed"]
+    s3 = (changed.system == 3) & (changed.method == "sts")
+    changed.loc[s3, "k"] = changed.loc[s3, "k"] + 1
+    assert list(compare(changed, base, 3.0)["what"]) == ["k changed"]
     # a uniformly slower machine (calibration LP slower by the same factor) is not a regression
     machine = base.copy()
-    machine[["t_solve_ms", "calibration_ms"]] *= 5
+    machine["t_solve_ms"] *= 5
+    machine["calibration_ms"] *= 5
     assert compare(base, machine, 3.0).empty
-    # and the CLI exits 1 with a table on the doctored file, 0 on an honest rerun
-    slow.to_csv(tmp_path / "slow.csv", index=False)
-    assert main(["regress", "--baseline", str(tiny_run), "--candidate", str(tmp_path / "slow.csv")]) == 1
-    rerun = tmp_path / "rerun.csv"
-    run_grid(expand(TINY), rerun, workers=1, progress=False)
-    assert main(["regress", "--baseline", str(tiny_run), "--candidate", str(rerun)]) == 0
+    # the CLI: exit 1 with a table against a doctored baseline file (20x faster, k changed)
+    doctored = Results(changed.assign(t_solve_ms=lambda d: d.t_solve_ms / 20))
+    doctored.export(tmp_path / "doctored.csv", "csv")
+    assert main(["regress", "--baseline", str(tmp_path / "doctored.csv"), "--candidate", str(tiny_run)]) == 1
+    # an honest export of the same records passes
+    Results.load(tiny_run).export(tmp_path / "honest.csv", "csv")
+    assert main(["regress", "--baseline", str(tmp_path / "honest.csv"), "--candidate", str(tiny_run)]) == 0
 
 
-def test_sigkill_midway_loses_and_duplicates_nothing(tmp_path):
+def test_export_round_trips_every_format(tiny_run, tmp_path):
+    frame = Results.load(tiny_run).frame
+    for fmt in ("csv", "json", "parquet"):
+        if fmt == "parquet":
+            pytest.importorskip("pyarrow")
+        out = tmp_path / f"all.{fmt}"
+        assert main(["results", "--results", str(tiny_run), "--format", fmt, "--out", str(out)]) == 0
+        back = Results.load(out).frame
+        assert list(back.columns) == list(frame.columns)
+        assert back.dtypes.astype(str).tolist() == frame.dtypes.astype(str).tolist()
+        assert back.sort_values(["key", "repeat"]).reset_index(drop=True)[["key", "repeat", "status", "k", "l"]] \
+            .equals(frame.sort_values(["key", "repeat"]).reset_index(drop=True)[["key", "repeat", "status", "k", "l"]])
+        assert back["options"].tolist() == frame["options"].tolist()
+
+
+def _cli(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "paamp_bench", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_two_concurrent_quick_runs_share_the_work(tmp_path):
+    """Two run-all --quick started together on one location: every (cell, repeat) once, none lost."""
+    work = tmp_path / "records"
+    cmd = [sys.executable, "-m", "paamp_bench", "run-all", "--quick", "--results", str(work), "--no-report",
+           "--workers", "1"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    cells = expand(load_grid("quick"))
+    recs = read_records(work)
+    assert len(recs) == len(cells) == len({(r.key, r.repeat) for r in recs})
+    assert {(c.key, c.repeat) for c in cells} == {(r.key, r.repeat) for r in recs}
+    ran = [int(o.split("run-all: ")[1].split(" cells run")[0]) for o, _ in outs]
+    assert sum(ran) == len(cells) and min(ran) > 0  # each did part of the work, nothing twice
+    assert not list((work / "leases").glob("*.lease"))
+
+
+def test_sigkill_midway_loses_nothing_and_the_next_run_takes_over(tmp_path):
     grid = {"repeats": {"*": 12}, "time_limit": {"*": 30},
             "cells": [{"method": "sts", "systems": [3], "options": {"lmax": 9}}]}
     cfg = tmp_path / "grid.json"
     cfg.write_text(json.dumps(grid))
-    out = tmp_path / "runs.csv"
-    cmd = [sys.executable, "-m", "paamp_bench", "run-all", "--config", str(cfg), "--results", str(out), "--no-report"]
+    work = tmp_path / "records"
+    cmd = [sys.executable, "-m", "paamp_bench", "run-all", "--grid", str(cfg), "--results", str(work),
+           "--no-report", "--workers", "1"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
-    while time.time() < deadline and len(read_rows(out)) < 3:
+    while time.time() < deadline and len(records_in(work) if work.is_dir() else []) < 3:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    first = read_rows(out)
+    first = {n: (work / n).read_bytes() for n in records_in(work)}
     assert 3 <= len(first) < 12
-    subprocess.run(cmd, check=True, timeout=300, capture_output=True)
-    final = read_rows(out)
-    keys = [(r["cell_id"], r["repeat"]) for r in final]
-    assert len(keys) == len(set(keys)) == 12
-    assert final[: len(first)] == first  # finished rows survive untouched
+    assert list((work / "leases").glob("*.lease"))  # the killed runner's claim is left behind
+    done = _cli("run-all", "--grid", str(cfg), "--results", str(work), "--no-report", "--workers", "1")
+    assert done.returncode == 0, done.stderr
+    final = read_records(work)
+    assert len(final) == len({(r.key, r.repeat) for r in final}) == 12
+    assert all((work / n).read_bytes() == b for n, b in first.items())  # finished records untouched
 
 
 # ---- faults: a method that raises, hangs or kills its process -----------------------------------
@@ -127,86 +228,54 @@ def faulty_methods():
         REGISTRY.pop(cls.name, None)
 
 
-def test_faulty_cells_become_rows_and_others_survive(tmp_path, faulty_methods, monkeypatch):
-    import paamp_bench.runner as runner
+def test_faulty_cells_become_records_at_their_limit(tmp_path, faulty_methods, monkeypatch):
+    import paamp_bench.harness as harness
 
-    monkeypatch.setattr(runner, "hard_limit", lambda cell: 3.0)
+    monkeypatch.setattr(harness, "hard_limit", lambda key: 3.0)
     grid = {"repeats": {"*": 1}, "time_limit": {"*": 1},
             "cells": [{"method": m, "systems": [3]} for m in ("test-raises", "test-hangs", "test-crashes")]
             + [{"method": "sts", "systems": [3], "options": {"lmax": 9}}]}
-    out = tmp_path / "runs.csv"
-    run_grid(expand(grid), out, workers=2, progress=False)
-    rows = {r["method"]: r for r in read_rows(out)}
-    assert rows["test-raises"]["status"] == "error" and "backend exploded" in rows["test-raises"]["message"]
-    assert rows["test-hangs"]["status"] == "timeout" and "hard limit" in rows["test-hangs"]["message"]
-    assert rows["test-crashes"]["status"] == "error" and "exit code 7" in rows["test-crashes"]["message"]
-    assert rows["sts"]["status"] == "solved"
+    work = tmp_path / "records"
+    run_grid(expand(grid), work, workers=2, progress=False)
+    recs = {r.key.method: r for r in read_records(work)}
+    assert recs["test-raises"].result.status == "error" and "backend exploded" in recs["test-raises"].result.message
+    assert recs["test-hangs"].result.status == "timeout" and "hard limit" in recs["test-hangs"].result.message
+    assert recs["test-crashes"].result.status == "error" and "exit code 7" in recs["test-crashes"].result.message
+    assert recs["sts"].result.status == "solved"
+    cells = records_module.summarise(Results.load(work).frame).set_index("method")
+    for m in ("test-raises", "test-hangs", "test-crashes"):
+        assert cells.at[m, "t_eff_ms"] == 1000.0  # counted at the 1 s limit in every aggregate
 
 
 def test_unwritable_results_are_reported(tmp_path, monkeypatch):
     import errno
 
-    from paamp_bench.runner import append_row
+    from paamp_bench.fsutil import atomic_write
 
-    blocker = tmp_path / "afile"
-    blocker.write_text("not a directory")
-    with pytest.raises(OSError, match="cannot write results file"):
-        append_row(blocker / "runs.csv", {"status": "solved"})
-    # disk full: the old file stays intact and no temp file is left behind
-    good = tmp_path / "runs.csv"
-    append_row(good, {"status": "solved", "cell_id": "a", "repeat": 0})
-    before = good.read_text()
+    good = tmp_path / "r.json"
+    atomic_write(good, "old")
 
     def full(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(os, "fsync", full)
     with pytest.raises(OSError, match="No space left on device"):
-        append_row(good, {"status": "solved", "cell_id": "b", "repeat": 0})
-    assert good.read_text() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "runs.csv"]
-
-
-def test_results_of_another_code_version_are_kept_apart(tiny_run, tmp_path):
-    from paamp_bench.runner import results_frame
-
-    df = pd.read_csv(tiny_run)
-    df.loc[:, "code_version"] = "0000000000000000"
-    old = tmp_path / "old.csv"
-    df.to_csv(old, index=False)
-    assert len(results_frame(old)) == 0  # never mixed into a report
-    assert len(results_frame(old, current_only=False)) == len(df)
-    counts = run_grid(expand(TINY), old, workers=1, progress=False)
-    assert counts["ran"] == 6  # rerun for this version, old rows kept
-    assert len(read_rows(old)) == 12
+        atomic_write(good, "new")
+    assert good.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
 
 
 @pytest.mark.parametrize("daemon", [False, True])
 def test_dask_executor_runs_the_same_cells(tmp_path, daemon):
-    """--scheduler: the grid through a local Dask cluster gives the same rows as the local executor."""
+    """--scheduler: the grid through a local Dask cluster gives the same records as the local executor."""
     dask = pytest.importorskip("dask")
     from distributed import LocalCluster
 
     grid = {"repeats": {"*": 1}, "cells": [{"method": "sts", "systems": [3, 8], "options": {"lmax": 9}}]}
-    out = tmp_path / "runs.csv"
+    work = tmp_path / "records"
     with dask.config.set({"distributed.worker.daemon": daemon}):
         with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-            counts = run_grid(expand(grid), out, scheduler=cluster.scheduler_address, progress=False)
+            counts = run_grid(expand(grid), work, scheduler=cluster.scheduler_address, progress=False)
     assert counts["ran"] == 2
-    rows = read_rows(out)
-    assert sorted((r["cell_id"], r["status"], r["k"], r["l"]) for r in rows) == \
-        [('s3/sts/{"lmax": 9}', "solved", "1", "4"), ('s8/sts/{"lmax": 9}', "solved", "3", "4")]
-
-
-def test_report_tables_and_plots(tiny_run, tmp_path):
-    from paamp_bench.report import write_report
-
-    out = write_report(tiny_run, tmp_path / "REPORT.md", update_readme=False)
-    text = out.read_text()
-    for caption in ("Table I", "Table II", "Formulations on the same libraries", "Library statistics",
-                    "What a status means"):
-        assert caption in text
-    assert "| sts(lmax=9) " in text and "| bnb " in text
-    assert (tmp_path / "plots" / "trajectory-system-3.png").stat().st_size > 10_000
-    assert (tmp_path / "plots" / "phase-system-8.png").is_file()
-    assert (tmp_path / "plots" / "performance-profile.png").is_file()
+    got = sorted((r.key.system, r.result.status, r.result.k, r.result.l) for r in read_records(work))
+    assert got == [(3, "solved", 1, 4), (8, "solved", 3, 4)]

@@ -1,0 +1,128 @@
+"""The report is a pure function of records: hand-made record sets (killed, crashed, timed out) -> known numbers."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from formulations import Problem, get_method
+from paamp_bench.cli import main
+from paamp_bench.fsutil import atomic_write
+from paamp_bench.harness import failure_result, variant
+from paamp_bench.library import default_library_path, load_library
+from paamp_bench.records import Record, Result, Results
+from paamp_bench.report import cell_table, table_formulations, table_ii, write_report
+from paamp_bench.runner import ProvenanceOf, expand
+
+GRID = {"repeats": {"sts": 3, "*": 1}, "time_limit": {"sts": 60, "bnb": 120, "*": 60},
+        "cells": [{"method": "sts", "systems": [3, 8]}, {"method": "bnb", "systems": [3, 8]},
+                  {"method": "bigm-highs", "systems": [3, 8]}]}
+# (system, method, repeat) -> t_solve in ms, or the failure status of that repeat
+PLAN = {(3, "sts", 0): 2.0, (3, "sts", 1): 4.0, (3, "sts", 2): 6.0,
+        (8, "sts", 0): 10.0, (8, "sts", 1): "timeout", (8, "sts", 2): 12.0,
+        (3, "bnb", 0): 0.5, (8, "bnb", 0): "error",
+        (3, "bigm-highs", 0): 1000.0, (8, "bigm-highs", 0): "timeout"}
+
+
+@pytest.fixture(scope="module")
+def handmade(tmp_path_factory):
+    """Records of the current provenance: real sts plans with set timings, killed and crashed repeats."""
+    folder = tmp_path_factory.mktemp("hand") / "records"
+    folder.mkdir()
+    prov = ProvenanceOf()
+    plans = {}
+    for sid in (3, 8):
+        lib = load_library(default_library_path(sid), sid)
+        plans[sid] = get_method("sts").run(Problem(lib, [0, 0], [np.pi, 0]))
+    for cell in expand(GRID):
+        key = cell.key
+        what = PLAN[(key.system, key.method, cell.repeat)]
+        if isinstance(what, str):
+            result = failure_result(key, what, "killed at the hard limit" if what == "timeout" else "crashed")
+        elif key.method == "sts":
+            result = Result.from_json(plans[key.system].to_json())  # a copy of the real plan
+            result.t_solve_ms = what
+        else:
+            result = failure_result(key, "solved", "")
+            result.l, result.t_solve_ms = 4, what
+        rec = Record(key, cell.repeat, prov(key), result, 0.5, 1.0, 0, variant(key))
+        atomic_write(folder / rec.file_name, json.dumps(rec.to_json()))
+    return folder
+
+
+def _sgm(*ms):
+    return math.exp(np.mean(np.log(np.array(ms) + 1.0))) - 1.0
+
+
+def test_unsolved_repeats_count_at_their_limit(handmade):
+    cells = cell_table(Results.load(handmade).frame).set_index(["system", "method"])
+    assert cells.at[(3, "sts"), "t_eff_ms"] == 4.0
+    assert (cells.at[(3, "sts"), "t_q1_ms"], cells.at[(3, "sts"), "t_q3_ms"]) == (3.0, 5.0)
+    assert cells.at[(8, "sts"), "t_eff_ms"] == 12.0  # median of 10, 60 000 (killed), 12
+    assert cells.at[(8, "sts"), "status"] == "solved/timeout" and not cells.at[(8, "sts"), "stable"]
+    assert cells.at[(8, "bnb"), "t_eff_ms"] == 120_000.0  # crashed: at bnb's 120 s limit
+    _, summary = table_formulations(cell_table(Results.load(handmade).frame))
+    got = {r["method"]: (r["solved"], float(r["shifted geomean t_solve (ms)"])) for _, r in summary.iterrows()}
+    assert got["sts(lmax=9)"] == (1, pytest.approx(_sgm(4, 12), abs=0.01))
+    assert got["bnb"] == (1, pytest.approx(_sgm(0.5, 120_000), abs=0.01))
+    assert got["bigm-highs"] == (1, pytest.approx(_sgm(1000, 60_000), abs=0.01))
+    # bnb's one solved cell is the fastest of all, but its crashed cell counts at 120 s: it is not ranked first
+    assert list(summary["method"]) == ["sts(lmax=9)", "bnb", "bigm-highs"]
+
+
+def test_table_ii_reports_median_and_spread(handmade):
+    t = table_ii(cell_table(Results.load(handmade).frame))
+    row = t[t["W #"] == 3].iloc[0]
+    assert row["t_solve (ms) [IQR]"] == "4.000 [3.000, 5.000]" and row["below paper"] == "yes"
+
+
+def test_write_report_from_records_alone(handmade, tmp_path):
+    out = write_report(handmade, tmp_path / "REPORT.md", update_readme=False)
+    text = out.read_text()
+    for caption in ("Table I", "Table II", "Formulations on the same libraries", "Library statistics",
+                    "What a status means", "differed between repeats"):
+        assert caption in text
+    assert f"{_sgm(4, 12):.2f}" in text and "| sts(lmax=9) " in text
+    assert (tmp_path / "plots" / "trajectory-system-3.png").stat().st_size > 10_000
+    assert (tmp_path / "plots" / "phase-system-8.png").is_file()
+    assert (tmp_path / "plots" / "performance-profile.png").is_file()
+
+
+def test_report_does_not_import_solvers():
+    import ast
+    from pathlib import Path
+
+    import paamp_bench.report as report
+
+    tree = ast.parse(Path(report.__file__).read_text())
+    imported = {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)} | \
+        {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    banned = {"builder", "graph", "decompose", "runner", "highspy", "formulations", "pyomo", "ortools", "lp"}
+    assert not {m for m in imported if m.split(".")[-1] in banned}, imported
+
+
+@pytest.mark.parametrize("command", ["report", "results", "regress-baseline", "regress-candidate"])
+@pytest.mark.parametrize("content", ["missing", "empty-dir", "empty-file", "garbage-file", "garbage-record"])
+def test_bad_results_are_exit_2_and_leave_nothing(command, content, tmp_path, capsys, handmade):
+    target = tmp_path / "in"
+    if content == "empty-dir":
+        target.mkdir()
+    elif content == "empty-file":
+        target = tmp_path / "in.csv"
+        target.write_text("")
+    elif content == "garbage-file":
+        target = tmp_path / "in.csv"
+        target.write_bytes(b"\x00\xffnot,a\nresults,file\n")
+    elif content == "garbage-record":
+        target.mkdir()
+        (target / "x.json").write_text('{"schema": 1, "key": ')
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    args = {"report": ["report", "--results", str(target), "--no-readme"],
+            "results": ["results", "--results", str(target)],
+            "regress-baseline": ["regress", "--baseline", str(target), "--candidate", str(handmade)],
+            "regress-candidate": ["regress", "--baseline", str(handmade), "--candidate", str(target)]}[command]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and "internal error" not in err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
