@@ -38,6 +38,7 @@ max_horizon (12).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import highspy
 import numpy as np
@@ -52,6 +53,43 @@ from .base import Formulation, Option, Problem, Stopwatch, register
 
 class _Timeout(Exception):
     pass
+
+
+@dataclass
+class SearchGraph:
+    """What the graph rules read: successor matrix adj[i, j], start and goal masks, and dist[j], the fewest
+    further segments from j to a goal polytope. Without the graph rule every transition is allowed."""
+
+    adj: np.ndarray
+    starts: np.ndarray
+    goals: np.ndarray
+    dist: np.ndarray
+
+    @classmethod
+    def of(cls, problem: Problem, use_graph: bool) -> "SearchGraph":
+        m = problem.library.m
+        if use_graph:
+            g = problem.graph
+            adj = np.zeros((m, m), dtype=bool)
+            if len(g.edges):
+                adj[g.edges[:, 0], g.edges[:, 1]] = True
+            starts = np.zeros(m, dtype=bool)
+            starts[g.starts(problem.x0)] = True
+            goals = np.zeros(m, dtype=bool)
+            goals[g.goals(problem.xf)] = True
+        else:
+            adj, starts, goals = (np.ones((m, m), dtype=bool), np.ones(m, dtype=bool), np.ones(m, dtype=bool))
+        # breadth-first on reversed edges
+        dist = np.full(m, np.iinfo(np.int32).max, dtype=np.int64)
+        dist[goals] = 0
+        frontier = goals.copy()
+        step = 0
+        while frontier.any():
+            step += 1
+            new = adj[:, frontier].any(axis=1) & (dist > step)
+            dist[new] = step
+            frontier = new
+        return cls(adj, starts, goals, dist)
 
 
 class HullRelaxation:
@@ -112,32 +150,9 @@ class BranchAndBound(Formulation):
         settings = dict(opts, time_limit=problem.time_limit)
         build = Stopwatch()
         lib = problem.library
-        m = lib.m
         builder = self.compiled(lib)
         builder.big_m  # bounding boxes, as for the MILPs: the library compile
-        if opts["graph"]:
-            g = problem.graph
-            adj = np.zeros((m, m), dtype=bool)
-            if len(g.edges):
-                adj[g.edges[:, 0], g.edges[:, 1]] = True
-            starts = np.zeros(m, dtype=bool)
-            starts[g.starts(problem.x0)] = True
-            goals = np.zeros(m, dtype=bool)
-            goals[g.goals(problem.xf)] = True
-        else:
-            adj = np.ones((m, m), dtype=bool)
-            starts = np.ones(m, dtype=bool)
-            goals = np.ones(m, dtype=bool)
-        # dist[j]: fewest further segments from j to a goal polytope (BFS on reversed edges)
-        dist = np.full(m, np.iinfo(np.int32).max, dtype=np.int64)
-        dist[goals] = 0
-        frontier = goals.copy()
-        step = 0
-        while frontier.any():
-            step += 1
-            new = adj[:, frontier].any(axis=1) & (dist > step)
-            dist[new] = step
-            frontier = new
+        sg = SearchGraph.of(problem, opts["graph"])
         t_build = build.ms
 
         seq_lp = SequenceLP(builder)
@@ -156,7 +171,7 @@ class BranchAndBound(Formulation):
                 relax = HullRelaxation(builder, l, problem.x0, problem.xf)
                 t_build += bc.ms
             try:
-                solution = self._search(l, adj, starts, goals, dist, opts, relax, seq_lp, problem, deadline, stats)
+                solution = self._search(l, sg, opts, relax, seq_lp, problem, deadline, stats)
             except _Timeout:
                 per_horizon.append({"l": l, "status": "timeout", "t_solve_ms": hc.ms,
                                     "nodes": stats["nodes"] - nodes_before})
@@ -185,8 +200,9 @@ class BranchAndBound(Formulation):
         return res
 
     @staticmethod
-    def _allowed(l: int, prefix: list[int], adj, starts, goals, dist, opts) -> np.ndarray:
+    def _allowed(l: int, prefix: list[int], sg: "SearchGraph", opts: dict) -> np.ndarray:
         """(l, m) mask of the polytopes each segment may still use, given the prefix."""
+        adj, starts, goals, dist = sg.adj, sg.starts, sg.goals, sg.dist
         m = len(starts)
         allowed = np.zeros((l, m), dtype=bool)
         k = len(prefix)
@@ -206,8 +222,10 @@ class BranchAndBound(Formulation):
             frontier = adj[mask].any(axis=0) if opts["graph"] else np.ones(m, dtype=bool)
         return allowed
 
-    def _search(self, l, adj, starts, goals, dist, opts, relax, seq_lp, problem, deadline, stats):
-        x0, xf = problem.x0, problem.xf
+    def _search(self, l: int, sg: "SearchGraph", opts: dict, relax, seq_lp, problem: Problem, deadline: float,
+                stats: dict):
+        """Depth-first over prefixes of length <= l; the first feasible leaf's (sequence, omegas), or None."""
+        x0, xf, dist = problem.x0, problem.xf, sg.dist
         stack: list[list[int]] = [[]]
         while stack:
             if time.perf_counter() >= deadline:
@@ -229,7 +247,7 @@ class BranchAndBound(Formulation):
                 if not seq_lp.solve(prefix, x0, None)[0]:
                     stats["pruned_prefix"] += 1
                     continue
-            allowed = self._allowed(l, prefix, adj, starts, goals, dist, opts)
+            allowed = self._allowed(l, prefix, sg, opts)
             children = np.flatnonzero(allowed[k])
             if len(children) == 0:
                 continue
