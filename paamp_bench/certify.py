@@ -1,4 +1,4 @@
-"""Soundness certificates: a proof that a polytope lies inside W_d (DESIGN.md section 5).
+"""Soundness certificates: a proof that a polytope lies inside W_d (docs/formats.md, section The certificate).
 
 The chord-band bound. Over a polytope P, each sampled angle q_k = h_k . omega
 lies in an interval [lo_k, hi_k] (two LPs). On that interval
@@ -65,13 +65,6 @@ def band_offsets(lo: np.ndarray, hi: np.ndarray, alpha: np.ndarray) -> tuple[np.
             cand.append(np.where(inside, f(q), np.nan))
     stack = np.vstack(cand)
     return np.nanmin(stack, axis=0) - 1e-12, np.nanmax(stack, axis=0) + 1e-12
-
-
-def sin_band(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Chord slope alpha and exact offsets (beta_min, beta_max) of sin(q) - alpha q on [lo, hi]."""
-    alpha = chord_slope(lo, hi)
-    beta_min, beta_max = band_offsets(lo, hi, alpha)
-    return alpha, beta_min, beta_max
 
 
 @dataclass(frozen=True)

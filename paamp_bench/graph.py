@@ -1,4 +1,4 @@
-"""The mode adjacency graph (paper Sec. IV-A, IV-B, V-C; DESIGN.md section 5).
+"""The mode adjacency graph (paper Sec. IV-A, IV-B, V-C).
 
 - Vertices: the library's polytopes. Edge i -> j iff S_i x_c S_j is non-empty,
   i.e. iff the 2-D polygons X_f(S_i) and X_0(S_j) intersect. The projections
@@ -30,8 +30,10 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import null_space
 from shapely import STRtree
-from shapely.geometry import Point, Polygon
+from shapely.geometry import MultiPoint, Point, Polygon
+from shapely.geometry.polygon import orient
 
+from .fsutil import atomic_write
 from .library import LIBRARY_DIR, PolytopeLibrary
 from .lp import PolytopeLP, chebyshev_ball
 
@@ -79,24 +81,22 @@ def project_polygon(A: np.ndarray, b: np.ndarray, M: np.ndarray, tol: float = 1e
 
 
 def _convex_hull_2d(points: np.ndarray) -> np.ndarray:
-    """Andrew's monotone chain, CCW, collinear points dropped."""
-    pts = np.unique(np.round(points, 13), axis=0)
+    """Vertices of the convex hull, CCW from the lexicographically smallest, no closing repeat.
+
+    Points are rounded to 13 decimals and de-duplicated first; collinear
+    points are dropped (GEOS, through shapely). Degenerate input: the distinct
+    points themselves, sorted, if there are at most two; the two ends of the
+    segment, sorted, if all are collinear.
+    """
+    pts = np.unique(np.round(np.asarray(points, dtype=float).reshape(-1, 2), 13), axis=0)
     if len(pts) <= 2:
         return pts
-
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower, upper = [], []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 1e-15:
-            lower.pop()
-        lower.append(p)
-    for p in pts[::-1]:
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 1e-15:
-            upper.pop()
-        upper.append(p)
-    return np.array(lower[:-1] + upper[:-1])
+    hull = MultiPoint(pts).convex_hull
+    if not isinstance(hull, Polygon):  # all collinear: a LineString through the two extremes
+        return np.unique(np.asarray(hull.coords, dtype=float), axis=0)
+    ring = np.asarray(orient(hull, sign=1.0).exterior.coords, dtype=float)[:-1]
+    first = np.lexsort((ring[:, 1], ring[:, 0]))[0]
+    return np.roll(ring, -first, axis=0)
 
 
 def _unit_ball_volume(dim: int) -> float:
@@ -231,25 +231,33 @@ class ModeGraph:
                 "estimator": self.estimator, "build_seconds": self.build_seconds}
         lens0 = np.array([len(p) for p in self.X0])
         lensf = np.array([len(p) for p in self.Xf])
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), edges=self.edges, volumes=self.volumes,
-                            X0=np.vstack(self.X0), Xf=np.vstack(self.Xf), lens0=lens0, lensf=lensf)
-        tmp.replace(path)
+        # a unique temporary name per writer, renamed over `path`: two workers building one cold cache
+        # each publish a whole file, and a reader never sees half of one
+        atomic_write(path, lambda f: np.savez_compressed(
+            f, meta=np.array(json.dumps(meta)), edges=self.edges, volumes=self.volumes,
+            X0=np.vstack(self.X0), Xf=np.vstack(self.Xf), lens0=lens0, lensf=lensf))
 
     @classmethod
     def load(cls, library: PolytopeLibrary, path: Path, estimator: str) -> "ModeGraph | None":
+        """The cached graph at `path`, or None if it is for another library, estimator or cache
+        version, or cannot be read (damaged, truncated, not a cache): the caller then rebuilds it."""
         try:
             with np.load(path, allow_pickle=False) as d:
                 meta = json.loads(str(d["meta"][()]))
                 if meta.get("cache_version") != CACHE_VERSION or meta.get("library_sha256") != library.sha256 \
                         or meta.get("estimator") != estimator:
                     return None
-                split0 = np.cumsum(d["lens0"])[:-1]
-                splitf = np.cumsum(d["lensf"])[:-1]
-                return cls(library, np.split(d["X0"], split0), np.split(d["Xf"], splitf),
-                           d["edges"], d["volumes"], estimator, float(meta.get("build_seconds", 0.0)))
-        except (OSError, ValueError, KeyError, json.JSONDecodeError):
-            return None
+                lens0, lensf, X0, Xf = d["lens0"], d["lensf"], d["X0"], d["Xf"]
+                edges, volumes = d["edges"], d["volumes"]
+                m = library.m
+                if not (lens0.shape == lensf.shape == (m,) and X0.shape == (int(lens0.sum()), 2)
+                        and Xf.shape == (int(lensf.sum()), 2) and edges.ndim == 2 and edges.shape[1] == 2
+                        and volumes.shape == (len(edges),) and np.all((edges >= 0) & (edges < m))):
+                    return None
+                return cls(library, np.split(X0, np.cumsum(lens0)[:-1]), np.split(Xf, np.cumsum(lensf)[:-1]),
+                           edges.astype(int), volumes, estimator, float(meta.get("build_seconds", 0.0)))
+        except Exception:  # noqa: BLE001 - a cache that cannot be read for any reason (bad zip, bad CRC,
+            return None    # zlib error, EOF, missing keys, wrong JSON) is rebuilt, never fatal
 
 
 def mode_graph(library: PolytopeLibrary, estimator: str = "box-mc", cache: bool = True,

@@ -58,8 +58,11 @@ def verify_plan(library: PolytopeLibrary, x0, xf, sequence, omegas) -> Verificat
     """Check a plan against the library, the model and an ODE replay (see module docstring)."""
     system = library.system
     seg = system.segment
-    W = np.asarray(omegas, dtype=float)
-    seq = [int(i) for i in sequence]
+    try:
+        W = np.asarray(omegas, dtype=float)
+        seq = [int(i) for i in sequence]
+    except (TypeError, ValueError):  # ragged or non-numeric: a malformed plan, not a crash
+        W, seq = np.empty((0, 0)), []
     failures: list[str] = []
     if W.ndim != 2 or W.shape[1] != system.n or len(seq) != len(W) or len(seq) == 0:
         return Verification(False, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf,

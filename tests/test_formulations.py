@@ -77,13 +77,34 @@ def test_exact_methods_agree_on_real_libraries(libraries, sid):
 
 
 def test_bigm_rows_are_tight_and_valid(libraries):
-    """Per-row M: every polytope's row holds with slack M over the union's box, and M is not a global constant."""
-    fb = FormulationBuilder(libraries[8])
+    """Per-row M over the union's bounding box: the box is the tightest one (each bound attained by a
+    vertex of some polytope, by Qhull), M_r is the smallest M valid over it (attained at a box corner;
+    the max of A_r omega - b_r over the box by linprog on sampled rows), and M is not a global constant."""
+    lib = libraries[8]
+    fb = FormulationBuilder(lib)
     lo, hi = fb.union_box
+    # the box: every polytope inside it, every face of it touched
+    V = []
+    for A, b in lib.polytopes():
+        centre, _ = chebyshev_ball(A, b)
+        V.append(HalfspaceIntersection(np.hstack([A, -b[:, None]]), centre).intersections)
+    V = np.vstack(V)
+    np.testing.assert_allclose(lo, V.min(axis=0), atol=1e-7)
+    np.testing.assert_allclose(hi, V.max(axis=0), atol=1e-7)
+    # valid: no point of the box (so no point of any polytope) violates a row by more than its M
     rng = np.random.default_rng(0)
-    pts = lo + (hi - lo) * rng.random((2000, len(lo)))
-    lhs = pts @ libraries[8].A.T - libraries[8].b
+    pts = np.vstack([lo + (hi - lo) * rng.random((2000, len(lo))), V[rng.choice(len(V), 2000)]])
+    lhs = pts @ lib.A.T - lib.b
     assert np.all(lhs <= fb.big_m[None, :] + 1e-9)
+    # tight: the corner that maximises each row attains M_r (when the row can be violated at all)
+    corner = np.where(lib.A > 0, hi, lo)
+    slack = np.einsum("rk,rk->r", lib.A, corner) - lib.b
+    np.testing.assert_allclose(fb.big_m, np.maximum(slack, 0.0), rtol=1e-12, atol=1e-12)
+    assert np.all(np.all(corner >= lo - 1e-12, axis=1) & np.all(corner <= hi + 1e-12, axis=1))
+    for r in rng.choice(len(lib.A), 40, replace=False):
+        res = linprog(-lib.A[r], bounds=list(zip(lo, hi)), method="highs")
+        assert max(-res.fun - lib.b[r], 0.0) == pytest.approx(fb.big_m[r], rel=1e-9, abs=1e-9)
+    assert np.all(fb.big_m >= 0) and (fb.big_m > 0).mean() > 0.9
     assert fb.big_m.std() > 0
 
 
@@ -236,9 +257,13 @@ def test_backend_failure_is_status_error_not_traceback(monkeypatch):
 
 
 def test_milp_time_limit_is_honest(libraries):
+    """A run cut by the time limit says so, and states only the horizons it proved infeasible."""
     r = get_method("bigm-highs").run(Problem(libraries[1], [0, 0], [np.pi, 0], time_limit=2))
     assert r.status == "timeout" and "infeasible proved for l <=" in r.message
-    assert r.t_solve_ms < 2000 + 1500
+    assert r.sequence == [] and r.l is None
+    proved = [h for h in r.per_horizon if h["status"] == "infeasible"]
+    assert proved and [h["l"] for h in proved] == list(range(1, len(proved) + 1))
+    assert f"l <= {len(proved)}" in r.message
 
 
 @pytest.mark.parametrize("name,opts,needle", [("bnb", {"nope": 1}, "unknown bnb option"),

@@ -2,10 +2,11 @@
 
 import json
 import shutil
-import zipfile
 
 import numpy as np
 import pytest
+from scipy.optimize import linprog
+from scipy.spatial import ConvexHull, HalfspaceIntersection
 
 from paamp_bench.certify import certificate
 from paamp_bench.errors import LibraryError
@@ -65,15 +66,105 @@ def test_certificate_is_a_true_upper_bound(libraries, rng):
         assert lib.certificates[i] <= sampled + 0.5
 
 
+def _facets(A, b, interior):
+    """Indices of the rows of {A x <= b} that are facets, by Qhull: the vertices of the polar set's hull
+    (row i maps to the dual point a_i / (b_i - a_i.interior); redundant rows map inside the hull)."""
+    dual = A / (b - A @ interior)[:, None]
+    return np.sort(ConvexHull(dual).vertices)
+
+
 @pytest.mark.parametrize("sid", [1, 8])
 def test_polytopes_bounded_nonempty_irredundant(libraries, sid):
+    """Every row of the stored polytopes is a facet (Qhull, independent of remove_redundant)."""
     lib = libraries[sid]
     for i in range(0, lib.m, 5):
         Ai, bi = lib.polytope(i)
         centre, radius = chebyshev_ball(Ai, bi)
         assert centre is not None and 0 < radius < np.inf
-        A2, _ = remove_redundant(Ai, bi)
-        assert len(A2) == len(Ai)
+        assert np.all(Ai @ centre < bi)
+        assert len(_facets(Ai, bi, centre)) == len(Ai), i
+
+
+def _with_redundant_rows(rng, dim):
+    """A random polytope (around the origin) plus rows that add nothing: exact duplicates, scaled copies,
+    loose parallel copies, convex combinations of two rows (touching or not), a zero row; shuffled."""
+    k = 3 * dim
+    A = rng.standard_normal((k, dim))
+    A /= np.linalg.norm(A, axis=1)[:, None]
+    A = np.vstack([A, np.eye(dim), -np.eye(dim)])
+    b = np.concatenate([rng.uniform(0.5, 1.5, k), np.full(2 * dim, 1.2)])
+    extra_A, extra_b = [], []
+    for i in rng.choice(len(A), 3, replace=False):  # duplicates
+        extra_A.append(A[i])
+        extra_b.append(b[i])
+    for i in rng.choice(len(A), 3, replace=False):  # scaled copies
+        c = rng.uniform(0.1, 10.0)
+        extra_A.append(c * A[i])
+        extra_b.append(c * b[i])
+    for i in rng.choice(len(A), 3, replace=False):  # loose parallel copies
+        extra_A.append(A[i])
+        extra_b.append(b[i] + rng.uniform(0.01, 1.0))
+    for slack in (0.0, 0.0, 0.3, 1e-3):  # implied by two rows: lam a_i + (1 - lam) a_j <= ... + slack
+        i, j = rng.choice(len(A), 2, replace=False)
+        lam = rng.uniform(0.2, 0.8)
+        extra_A.append(lam * A[i] + (1 - lam) * A[j])
+        extra_b.append(lam * b[i] + (1 - lam) * b[j] + slack)
+    extra_A.append(np.zeros(dim))
+    extra_b.append(1.0)
+    A_all = np.vstack([A, extra_A])
+    b_all = np.concatenate([b, extra_b])
+    order = rng.permutation(len(A_all))
+    return A_all[order], b_all[order]
+
+
+def _normalised_rows(A, b):
+    norms = np.linalg.norm(A, axis=1)
+    return {tuple(np.round(np.append(a / n, c / n), 7)) for a, c, n in zip(A, b, norms)}
+
+
+@pytest.mark.parametrize("dim", [2, 3, 5])
+def test_remove_redundant_keeps_exactly_the_facets(dim):
+    """On inputs with redundant rows of every kind, remove_redundant returns the facets Qhull finds, each
+    once, normalised; the polytope (its Qhull vertex set) is unchanged."""
+    rng = np.random.default_rng(dim)
+    for _ in range(10):
+        A, b = _with_redundant_rows(rng, dim)
+        A2, b2 = remove_redundant(A, b)
+        nonzero = np.linalg.norm(A, axis=1) > 0
+        ref = _facets(A[nonzero], b[nonzero], np.zeros(dim))  # the origin is inside by construction
+        assert len(A2) < len(A) - 13  # at least the 14 added rows went
+        assert len(A2) == len(_normalised_rows(A[nonzero][ref], b[nonzero][ref]))
+        assert _normalised_rows(A2, b2) == _normalised_rows(A[nonzero][ref], b[nonzero][ref])
+        np.testing.assert_allclose(np.linalg.norm(A2, axis=1), 1.0)
+        V = HalfspaceIntersection(np.hstack([A[nonzero], -b[nonzero, None]]), np.zeros(dim)).intersections
+        V2 = HalfspaceIntersection(np.hstack([A2, -b2[:, None]]), np.zeros(dim)).intersections
+        assert _point_set(V) == _point_set(V2)
+
+
+def _point_set(V):
+    return {tuple(v) for v in np.round(V, 7)}
+
+
+def test_remove_redundant_against_per_row_lps():
+    """The LP definition, row by row with scipy: each kept row is needed (dropping it lets a_i.x exceed
+    b_i), and every input row holds on the kept polytope."""
+    rng = np.random.default_rng(99)
+    A, b = _with_redundant_rows(rng, 4)
+    # near-duplicates of two facets, apart by more than the duplicate merge's rounding (1e-12) and less
+    # than the redundancy tolerance: one of each pair must stay
+    A0, b0 = remove_redundant(A, b)
+    near = A0[:2] + 1e-11 * rng.standard_normal((2, 4))
+    A, b = np.vstack([A, near]), np.concatenate([b, b0[:2]])
+    A2, b2 = remove_redundant(A, b)
+    assert len(A2) == len(A0)
+    for i in range(len(A2)):
+        rest = np.delete(np.arange(len(A2)), i)
+        res = linprog(-A2[i], A_ub=np.vstack([A2[rest], A2[i]]), b_ub=np.append(b2[rest], b2[i] + 1.0),
+                      bounds=(None, None), method="highs")
+        assert res.status == 0 and -res.fun > b2[i] + 1e-6, i
+    for a, c in zip(A, b):
+        res = linprog(-a, A_ub=A2, b_ub=b2, bounds=(None, None), method="highs")
+        assert res.status == 0 and -res.fun <= c + 1e-9
 
 
 def test_library_stats_dataframe(libraries):

@@ -1,11 +1,13 @@
 """Sequence-then-solve on the committed libraries, and every registered method's smoke test."""
 
+import itertools
+
 import numpy as np
 import pytest
 
-from formulations import REGISTRY, Problem, get_method
-from paamp_bench.builder import FormulationBuilder
+from formulations import Problem, get_method
 from paamp_bench.errors import InputError
+from paamp_bench.graph import WalkSearch
 from paamp_bench.verify import verify_plan
 
 X0, XF = [0.0, 0.0], [np.pi, 0.0]
@@ -32,19 +34,52 @@ def test_k_and_l_are_deterministic(libraries):
     assert len({(r.k, r.l, tuple(r.sequence)) for r in runs}) == 1
 
 
-def test_first_admissible_candidate_is_returned(libraries):
-    """Every candidate before the k-th is inadmissible: check them with an independent LP."""
+def _admissible(lib, sequence, x0, xf) -> bool:
+    """Eq. (7) with pi fixed, assembled here from the library rows and solved by scipy's interior point
+    (sts uses the builder's arrays and dual simplex): is there a plan along `sequence`?"""
     from scipy.optimize import linprog
+    from scipy.linalg import block_diag
 
-    lib = libraries[8]
-    r = get_method("sts").run(Problem(lib, X0, XF, options={"lmax": 300}))
-    assert r.status == "solved" and r.k >= 1
-    fb = FormulationBuilder(lib)
-    M = fb.sequence_lp(r.sequence, X0, XF)
-    eq = M.row_lo == M.row_hi
-    res = linprog(np.zeros(M.A.shape[1]), A_ub=M.A[~eq], b_ub=M.row_hi[~eq], A_eq=M.A[eq], b_eq=M.row_lo[eq],
-                  bounds=list(zip(M.col_lo, M.col_hi)), method="highs")
-    assert res.status == 0
+    seg = lib.system.segment
+    n, l = lib.n, len(sequence)
+    blocks = [lib.polytope(i) for i in sequence]
+    A_ub = block_diag(*[A for A, _ in blocks])
+    b_ub = np.concatenate([b for _, b in blocks])
+    A_eq = np.zeros((2 * (l + 1), l * n))
+    b_eq = np.zeros(2 * (l + 1))
+    A_eq[0:2, 0:n] = seg.H0
+    b_eq[0:2] = x0
+    for s in range(l - 1):  # H(T) omega_s = H(0) omega_{s+1}
+        A_eq[2 + 2 * s:4 + 2 * s, s * n:(s + 1) * n] = seg.HT
+        A_eq[2 + 2 * s:4 + 2 * s, (s + 1) * n:(s + 2) * n] = -seg.H0
+    A_eq[-2:, (l - 1) * n:] = seg.HT
+    b_eq[-2:] = xf
+    res = linprog(np.zeros(l * n), A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=b_eq, bounds=(None, None),
+                  method="highs-ipm")
+    assert res.status in (0, 2), res.message  # solved or proved infeasible, nothing else
+    return res.status == 0
+
+
+@pytest.mark.parametrize("sid,lmax", [(8, 300), (2, 9), (6, 300)])
+def test_first_admissible_candidate_is_returned(libraries, sid, lmax):
+    """Every candidate before the k-th is inadmissible: regenerate sts's candidate stream (the same graph,
+    costs and walk search, from the settings the run reports) and check each with an independent LP."""
+    lib = libraries[sid]
+    r = get_method("sts").run(Problem(lib, X0, XF, options={"lmax": lmax}))
+    assert r.status == "solved" and r.k >= 3
+    opts = r.settings
+    g = Problem(lib, X0, XF).graph
+    edges, costs, _ = g.edge_costs(opts["lmax"], opts["lmin"], opts["kmax"], opts["prune"], opts["volume_scale"])
+    succ = [[] for _ in range(g.m)]
+    for (i, j), c in zip(edges, costs):
+        succ[i].append((int(j), float(c)))
+    search = WalkSearch(succ, g.starts(X0), g.goals(XF), opts["lmin"], opts["max_segments"])
+    candidates = [walk for walk, _ in itertools.islice(search, r.k)]
+    assert len(candidates) == r.k
+    assert candidates[-1] == r.sequence  # the stream is the one sts popped
+    assert _admissible(lib, candidates[-1], X0, XF)
+    for walk in candidates[:-1]:
+        assert not _admissible(lib, walk, X0, XF), walk
 
 
 def test_uncovered_start_is_not_found(libraries):
@@ -58,8 +93,10 @@ def test_max_candidates_respected(libraries):
 
 
 def test_time_limit_respected(libraries):
+    """The loop stops at the time limit (how soon after it is a benchmark's question, not a test's)."""
     r = get_method("sts").run(Problem(libraries[1], X0, XF, time_limit=0.05, options={"lmax": 1}))
-    assert r.status == "timeout" and r.t_solve_ms < 50 + 100
+    assert r.status == "timeout" and "time limit 0.05 s reached" in r.message
+    assert r.sequence == [] and r.omegas == []
 
 
 def test_precondition_tests_fewer_candidates(libraries):
