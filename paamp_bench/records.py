@@ -240,8 +240,8 @@ NOT_CODE = {"report.py", "readme.py", "cli.py", "progress.py", "__main__.py", "l
 
 def core_files() -> list[str]:
     """The shared core every method runs: the package's modules less presentation, plus the method base."""
-    files = [p for p in sorted((ROOT / "paamp_bench").glob("*.py")) if p.name not in NOT_CODE]
-    return [str(p.relative_to(ROOT)) for p in files] + ["formulations/base.py"]
+    files = [p for p in sorted((CODE_ROOT / "paamp_bench").glob("*.py")) if p.name not in NOT_CODE]
+    return [str(p.relative_to(CODE_ROOT)) for p in files] + ["formulations/base.py"]
 
 
 def method_code_files(method_cls: type) -> tuple[str, ...]:
@@ -367,7 +367,10 @@ class Results:
         df = self.frame
         if not len(df):
             return self
-        code_now = {files: hash_files(files) for files in {tuple(f) for f in df["code_files"]}}
+        core = set(core_files())
+        # current: its files hash as they did, and no core module was added since (the runner would rerun it)
+        code_now = {files: hash_files(files) if core <= set(files) else None
+                    for files in {tuple(f) for f in df["code_files"]}}
         lib_now = {}
         for system, role in {(int(s), str(r)) for s, r in zip(df["system"], df["library_role"])}:
             try:

@@ -108,6 +108,10 @@ def test_editing_one_formulation_reruns_its_cells_only(tiny_run, tmp_path, monke
     assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 0
     # regress matches on the key alone: the rerun after the edit passes against the original
     assert main(["regress", "--baseline", str(tiny_run), "--candidate", str(work)]) == 0
+    assert len(Results.load(work).current()) == 6
+    (code / "paamp_bench" / "newcore.py").write_text("X = 1\n")  # a new core module: every cell is stale
+    assert len(Results.load(work).current()) == 0
+    assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 6
 
 
 def test_regress_detects_doctored_baselines(tiny_run, tmp_path):
