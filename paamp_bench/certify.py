@@ -138,3 +138,103 @@ def band_rows(system: System, bounds: LinearTorqueBounds, margin: float = 1e-7) 
     return A, b
 
 
+
+
+# ---- the exact counter-example oracle ------------------------------------------------------------
+@dataclass(frozen=True)
+class TorqueRange:
+    """Exact extremes of u(t, omega) over a polytope at each time t (up to the LP tolerance).
+
+    u_hi[k] = max over P of u(t_k), attained at q(t_k) = theta_hi[k]; u_lo, theta_lo the same for the min.
+    """
+
+    times: np.ndarray
+    u_hi: np.ndarray
+    theta_hi: np.ndarray
+    u_lo: np.ndarray
+    theta_lo: np.ndarray
+
+    @property
+    def worst(self) -> float:
+        """max over the times of max |u| over P."""
+        return float(np.max(np.maximum(self.u_hi, -self.u_lo)))
+
+
+def _chain(points: np.ndarray, upper: bool) -> np.ndarray:
+    """The upper (or lower) convex chain of 2-D points, left to right (Andrew's monotone chain)."""
+    sign = 1.0 if upper else -1.0
+    pts = points[np.lexsort((sign * points[:, 1], points[:, 0]))][::-1]  # by x, best y first within an x
+    pts = pts[np.unique(pts[:, 0], return_index=True)[1]]  # one point per x: the highest (lowest)
+    out: list[np.ndarray] = []
+    for p in pts:
+        while len(out) >= 2:
+            (ax, ay), (bx, by) = out[-2], out[-1]
+            cross = (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax)
+            if sign * cross >= 0:  # b is not strictly outside the chord a-p: drop it
+                out.pop()
+            else:
+                break
+        out.append(p)
+    return np.array(out)
+
+
+def chain_extreme(chain: np.ndarray, inertia: float, gravity: float, upper: bool) -> tuple[float, float]:
+    """max (upper) or min (lower) of inertia F(theta) + gravity sin(theta) along a piecewise-linear chain.
+
+    On a piece of slope s the derivative is inertia s + gravity cos(theta): the extremes sit at the ends
+    of the piece or where cos(theta) = -inertia s / gravity, theta = +-arccos(.) + 2 pi j inside the
+    piece (a piece may be wider than 2 pi). Returns (value, theta)."""
+    sign = 1.0 if upper else -1.0
+    best_val, best_theta = -np.inf, np.nan
+    th, F = chain[:, 0], chain[:, 1]
+    vals = sign * (inertia * F + gravity * np.sin(th))
+    i = int(np.argmax(vals))
+    best_val, best_theta = float(vals[i]), float(th[i])
+    for (a, fa), (b, fb) in zip(chain[:-1], chain[1:]):
+        s = (fb - fa) / (b - a)
+        c = -inertia * s / gravity
+        if abs(c) > 1.0:
+            continue  # monotone on the piece: the ends decide
+        base = np.arccos(c)
+        for j in range(int(np.floor(a / (2 * np.pi))) - 1, int(np.ceil(b / (2 * np.pi))) + 1):
+            for theta in (base + 2 * np.pi * j, -base + 2 * np.pi * j):
+                if a < theta < b:
+                    v = sign * (inertia * (fa + s * (theta - a)) + gravity * np.sin(theta))
+                    if v > best_val:
+                        best_val, best_theta = float(v), float(theta)
+    return sign * best_val, best_theta
+
+
+def exact_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray | None = None,
+                       lp: PolytopeLP | None = None) -> TorqueRange:
+    """The exact max and min of u(t, omega) over P = {A omega <= b} at each time (default: the samples).
+
+    With q(t) = h . omega and qdd(t) = g . omega, u = m l^2 qdd + m g l sin(q), and sin depends on q
+    alone, so max_P u = max_theta m l^2 F(theta) + m g l sin(theta), F(theta) = max{g . omega : omega in P,
+    h . omega = theta}: the upper edge of P's 2-D shadow under (h, g), concave and piecewise linear
+    (the lower edge gives the min). The shadow is computed by support-function refinement (exact to the
+    LP tolerance, about 1e-9 in the shadow's coordinates); each piece is then maximised in closed form.
+    """
+    from .graph import project_polygon
+
+    seg = system.segment
+    p = seg.pendulum
+    times = seg.sample_times if times is None else np.asarray(times, dtype=float)
+    lp = lp or PolytopeLP(A, b)
+    H, G = seg.q_rows(times), seg.qdd_rows(times)
+    out = np.empty((4, len(times)))
+    for k in range(len(times)):
+        shadow = project_polygon(A, b, np.vstack([H[k], G[k]]), lp=lp)
+        out[0, k], out[1, k] = chain_extreme(_chain(shadow, True), p.inertia, p.gravity_torque, True)
+        out[2, k], out[3, k] = chain_extreme(_chain(shadow, False), p.inertia, p.gravity_torque, False)
+    return TorqueRange(times, out[0], out[1], out[2], out[3])
+
+
+def worst_point(system: System, A: np.ndarray, b: np.ndarray, t: float, theta: float,
+                upper: bool = True) -> np.ndarray | None:
+    """A witness: omega in P with q(t) = theta and qdd(t) extreme, so u(t, omega) is the oracle's value."""
+    seg = system.segment
+    h, g = seg.q_rows(np.array([t]))[0], seg.qdd_rows(np.array([t]))[0]
+    lp = PolytopeLP(np.vstack([A, h, -h]), np.concatenate([b, [theta + 1e-12, -theta + 1e-12]]))
+    status, _, omega = lp.maximise(g if upper else -g)
+    return omega if status == "optimal" else None

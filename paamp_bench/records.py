@@ -233,9 +233,9 @@ def clean_json(obj):
 
 # ---- code identity ----------------------------------------------------------------------------
 # Modules that cannot change a number: presentation, the command line, grid handling and claims, the
-# regression check, and the library builders (a library enters by its content hash). What a cell runs and how it is timed is in harness.py, which is part of the core.
+# regression check, this module (containers and tables) and atomic writes, and the library builders (a library enters by its content hash). What a cell runs and how it is timed is in harness.py, which is part of the core.
 NOT_CODE = {"report.py", "readme.py", "cli.py", "progress.py", "__main__.py", "leases.py", "runner.py", "regress.py",
-            "decompose.py", "certify.py"}
+            "records.py", "fsutil.py", "decompose.py", "certify.py"}
 
 
 def core_files() -> list[str]:
@@ -437,6 +437,11 @@ def _read_export(path: Path):
     if missing:
         raise InputError(f"{path}: not a results export (missing columns {missing[:5]}"
                          f"{' ...' if len(missing) > 5 else ''})")
+    required = ["key", "system", "method", "repeat", "status", "time_limit", "code_hash", "library_sha256"]
+    blank = df[required].isna() | (df[required].astype(str) == "")
+    if blank.any(axis=None):
+        line = int(np.flatnonzero(blank.any(axis=1).to_numpy())[0]) + 2
+        raise InputError(f"{path}: row {line} is incomplete (truncated or damaged export)")
     rows = df.to_dict("records")
     try:
         for row in rows:

@@ -103,7 +103,8 @@ def test_report_does_not_import_solvers():
 
 
 @pytest.mark.parametrize("command", ["report", "results", "regress-baseline", "regress-candidate"])
-@pytest.mark.parametrize("content", ["missing", "empty-dir", "empty-file", "garbage-file", "garbage-record"])
+@pytest.mark.parametrize("content", ["missing", "empty-dir", "empty-file", "garbage-file", "garbage-record",
+                                     "truncated-export"])
 def test_bad_results_are_exit_2_and_leave_nothing(command, content, tmp_path, capsys, handmade):
     target = tmp_path / "in"
     if content == "empty-dir":
@@ -114,6 +115,11 @@ def test_bad_results_are_exit_2_and_leave_nothing(command, content, tmp_path, ca
     elif content == "garbage-file":
         target = tmp_path / "in.csv"
         target.write_bytes(b"\x00\xffnot,a\nresults,file\n")
+    elif content == "truncated-export":
+        target = tmp_path / "in.csv"
+        Results.load(handmade).export(target, "csv")
+        text = target.read_text()
+        target.write_text(text[: text.rindex("\n", 0, len(text) - 1) + 40])  # the last line cut short
     elif content == "garbage-record":
         target.mkdir()
         (target / "x.json").write_text('{"schema": 1, "key": ')

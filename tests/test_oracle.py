@@ -1,0 +1,50 @@
+"""The exact counter-example oracle: max/min of the torque over a polytope, attained and never exceeded."""
+
+import numpy as np
+import pytest
+
+from paamp_bench.certify import _chain, chain_extreme, exact_torque_range, worst_point
+from paamp_bench.library import sample_polytope
+from paamp_bench.lp import chebyshev_ball
+
+
+def test_chain_extreme_against_dense_evaluation(rng):
+    inertia, gravity = 0.1, 0.981
+    for _ in range(50):
+        x = np.sort(rng.uniform(-8, 8, rng.integers(1, 6)))
+        y = rng.normal(0, 20, len(x))
+        chain = _chain(np.column_stack([x, y]), True)
+        th = np.union1d(np.linspace(chain[0, 0], chain[-1, 0], 50_001), chain[:, 0])  # the kinks too
+        F = np.interp(th, chain[:, 0], chain[:, 1])
+        dense = inertia * F + gravity * np.sin(th)
+        val, theta = chain_extreme(chain, inertia, gravity, True)
+        assert val >= dense.max() - 1e-12
+        assert val <= dense.max() + 1e-7  # between kinks f'' <= gravity: the grid misses at most 6e-8
+        assert np.isclose(inertia * np.interp(theta, chain[:, 0], chain[:, 1]) + gravity * np.sin(theta), val)
+
+
+def test_upper_chain_is_concave_and_on_top(rng):
+    pts = rng.normal(size=(40, 2))
+    up, lo = _chain(pts, True), _chain(pts, False)
+    assert np.all(np.diff(up[:, 0]) > 0) and np.all(np.diff(np.diff(up[:, 1]) / np.diff(up[:, 0])) < 1e-12)
+    assert np.all(np.diff(np.diff(lo[:, 1]) / np.diff(lo[:, 0])) > -1e-12)
+    for p in pts:
+        assert np.interp(p[0], up[:, 0], up[:, 1]) >= p[1] - 1e-12 >= np.interp(p[0], lo[:, 0], lo[:, 1]) - 2e-12
+
+
+@pytest.mark.parametrize("system_id", [1, 8])
+def test_oracle_bounds_samples_is_attained_and_below_the_certificate(libraries, system_id, rng):
+    lib = libraries[system_id]
+    s = lib.system
+    for i in rng.choice(lib.m, 3, replace=False):
+        A, b = lib.polytope(int(i))
+        rng_ = exact_torque_range(s, A, b)
+        centre, _ = chebyshev_ball(A, b)
+        pts = sample_polytope(A, b, 4000, rng, centre)
+        u = np.array([s.segment.torque(w) for w in pts])  # (points, d)
+        assert np.all(u.max(axis=0) <= rng_.u_hi + 1e-7) and np.all(u.min(axis=0) >= rng_.u_lo - 1e-7)
+        assert rng_.worst <= lib.certificates[i] + 1e-7  # the band certificate is a (looser) upper bound
+        for k in range(s.d):
+            w = worst_point(s, A, b, s.segment.sample_times[k], rng_.theta_hi[k])
+            assert w is not None and np.all(A @ w <= b + 1e-7)
+            assert s.segment.torque(w)[k] == pytest.approx(rng_.u_hi[k], abs=1e-6)
