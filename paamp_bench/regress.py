@@ -24,8 +24,9 @@ def compare(baseline: pd.DataFrame, candidate: pd.DataFrame, factor: float) -> p
 
     def label(frame, key):
         r = frame.loc[key]
-        opts = ",".join(f"{k}={v}" for k, v in r["options"].items())
-        return f"s{r['system']}/{r['method']}[{opts}]@{r['library_role']}"
+        opts = ",".join(f"{k}={v}" for k, v in sorted(r["variant"].items()))
+        return f"s{r['system']}/{r['method']}" + (f"[{opts}]" if opts else "") + f" @{r['library_role']}" \
+            + f" (limit {r['time_limit']:g} s)"
 
     for key in b.index.difference(c.index):
         problems.append({"cell": label(b, key), "what": "missing in candidate", "baseline": "", "candidate": ""})

@@ -111,6 +111,13 @@ def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.
             row = {"W #": sid, "library": role}
             row.update({c: (round(st[c], 4) if isinstance(st.get(c), float) else st.get(c)) for c in cols} if st
                        else {"m": "facts missing: run library-stats --save"})
+            audit = (f or {}).get("torque_audit")
+            if audit:
+                row.update({"exact max \|u\|/u_max at samples": round(audit["exact_sample_worst"] / st["u_max"], 5),
+                            f"exact max \|u\|/u_max, {audit['dense_points_per_segment']} times":
+                                round(audit["exact_dense_worst_ratio"], 4),
+                            "polytopes over u_max between samples":
+                                f"{audit['polytopes_over_limit_dense']} of {audit['m']}"})
             rows.append(row)
     return pd.DataFrame(rows)
 
@@ -198,7 +205,7 @@ def table_horizons(cells: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for sid, grp in formulation_cells(cells).groupby("system"):
         row = {"W #": int(sid)}
-        for _, r in grp.iterrows():
+        for _, r in grp.sort_values("label").iterrows():
             row[r.label] = _fmt(r.l, 0) if r.solved else r.status
         rows.append(row)
     return pd.DataFrame(rows)
@@ -482,7 +489,10 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
                           unstable[["system", "label", "library_role", "status", "k_all", "l_all"]])
     parts += _section("Library statistics",
                       "Stored at decompose time (`library-stats --save`): coverage is the fraction of W_d "
-                      "(uniform samples of the domain box) inside the union of polytopes, with its standard error.",
+                      "(uniform samples of the domain box) inside the union of polytopes, with its standard error. "
+                      "The exact columns are the oracle's (`certify.exact_torque_range`): the true max of |u| over "
+                      "each polytope at the d sample times (what the certificate proves <= u_max) and at evenly "
+                      "spaced times in [0, T] (exact at those times, not proved between them).",
                       table_library_stats({role: library_facts(role) for role in roles}))
     parts += _section("What a status means", "",
                       pd.DataFrame([{"status": k, "meaning": v} for k, v in STATUS_MEANING.items()]))
