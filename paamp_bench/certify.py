@@ -238,3 +238,39 @@ def worst_point(system: System, A: np.ndarray, b: np.ndarray, t: float, theta: f
     lp = PolytopeLP(np.vstack([A, h, -h]), np.concatenate([b, [theta + 1e-12, -theta + 1e-12]]))
     status, _, omega = lp.maximise(g if upper else -g)
     return omega if status == "optimal" else None
+
+
+def _audit_one(args) -> tuple[float, float]:
+    system_id, A, b, dense_times = args
+    from .systems import get_system
+
+    system = get_system(system_id)
+    lp = PolytopeLP(A, b)
+    return exact_torque_range(system, A, b, lp=lp).worst, exact_torque_range(system, A, b, dense_times, lp).worst
+
+
+def torque_audit(library, points_per_segment: int = 51, workers: int | None = None) -> dict:
+    """What the oracle says of a library: per polytope, the exact max |u| over it at the d sample times
+    (the quantity the certificate bounds) and at `points_per_segment` evenly spaced times in [0, T]
+    (exact at those times; between them it is not proved), beside the stored band certificates."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    system = library.system
+    dense = np.linspace(0.0, system.T, points_per_segment)
+    jobs = [(system.id, A, b, dense) for A, b in library.polytopes()]
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            out = np.array(list(pool.map(_audit_one, jobs, chunksize=4)))
+    else:
+        out = np.array([_audit_one(j) for j in jobs])
+    at_samples, at_dense = out[:, 0], out[:, 1]
+    certs = library.certificates if library.certificates is not None else np.full(library.m, np.nan)
+    u = system.u_max
+    return {"exact_sample_worst": float(at_samples.max()), "polytopes_over_limit_at_samples":
+            int((at_samples > u * (1 + 1e-9)).sum()),
+            "certificate_max": float(np.max(certs)), "certificate_slack_median": float(np.median(certs - at_samples)),
+            "dense_points_per_segment": int(points_per_segment), "exact_dense_worst": float(at_dense.max()),
+            "exact_dense_worst_ratio": float(at_dense.max() / u),
+            "polytopes_over_limit_dense": int((at_dense > u * (1 + 1e-9)).sum()), "m": int(library.m)}

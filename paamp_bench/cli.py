@@ -140,7 +140,7 @@ def cmd_library_stats(args) -> int:
     if args.save:
         from .decompose import write_library_facts
 
-        print(f"facts written to {write_library_facts(lib, samples=args.samples)}")
+        print(f"facts written to {write_library_facts(lib, samples=args.samples, audit=not args.keep_audit)}")
         return 0
     df = library_stats(lib, samples=args.samples)
     if args.json:
@@ -294,8 +294,14 @@ def cmd_results(args) -> int:
     return 0
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults shown beside each flag; descriptions kept as written."""
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Each flag's default beside its help (unless the help states it, or there is none); descriptions as written."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        return f"{text} (default: {action.default})"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -333,7 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="uniform domain-box points for the coverage estimate")
     s.add_argument("--json", action="store_true", help="JSON instead of a table")
     s.add_argument("--save", action="store_true",
-                   help="write the library's facts file (statistics, X_0/X_f polygons) that the report reads")
+                   help="write the library's facts file (statistics, coverage of the reference samples, X_0/X_f "
+                        "polygons, the exact torque audit) that the report reads")
+    s.add_argument("--keep-audit", action="store_true",
+                   help="with --save: keep the stored torque audit of this same library (it takes a minute or two)")
 
     s = command("solve", "solve one query and print the solution (exit 1 unless solved)", cmd_solve,
                 epilog="Method options (--option KEY=VALUE, JSON values):\n" + methods_help())

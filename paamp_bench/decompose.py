@@ -268,12 +268,14 @@ def decompose(system: System | int, method: str = "paper", seed: int = 0,
     )
 
 
-def write_library_facts(library: PolytopeLibrary, samples: int = 100_000) -> Path:
+def write_library_facts(library: PolytopeLibrary, samples: int = 100_000, audit: bool = True) -> Path:
     """Store, beside the library file, the facts the report shows: its statistics (coverage of W_d
-    from `samples` uniform box points, rows, boundary sets) and the X_0/X_f polygons of every polytope.
-    The report reads them and never recomputes (it solves nothing)."""
+    from `samples` uniform box points, rows, boundary sets), the X_0/X_f polygons of every polytope and
+    the exact-oracle audit of its torque (`certify.torque_audit`). The report reads them and never
+    recomputes (it solves nothing)."""
+    from .certify import torque_audit
     from .graph import mode_graph
-    from .library import library_stats, write_facts
+    from .library import library_stats, read_facts, write_facts
 
     stats = library_stats(library, samples=samples).iloc[0].to_dict()
     graph = mode_graph(library)
@@ -281,4 +283,14 @@ def write_library_facts(library: PolytopeLibrary, samples: int = 100_000) -> Pat
              "coverage_samples": int(samples),
              "X0": [np.round(p, 5).tolist() for p in graph.X0], "Xf": [np.round(p, 5).tolist() for p in graph.Xf],
              "graph_edges": int(len(graph.edges))}
+    from .coverage import coverage, load_reference, reference_path, write_reference
+
+    if not reference_path(library.system.id).is_file():
+        write_reference(library.system)
+    facts["coverage"] = coverage(library, load_reference(library.system))
+    old = read_facts(library.path) if library.path else None
+    if audit:
+        facts["torque_audit"] = torque_audit(library)
+    elif old and "torque_audit" in old:
+        facts["torque_audit"] = old["torque_audit"]  # the same library: its audit still holds
     return write_facts(library, facts)

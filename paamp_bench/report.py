@@ -111,6 +111,12 @@ def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.
             row = {"W #": sid, "library": role}
             row.update({c: (round(st[c], 4) if isinstance(st.get(c), float) else st.get(c)) for c in cols} if st
                        else {"m": "facts missing: run library-stats --save"})
+            cov = (f or {}).get("coverage")
+            if cov:  # the held-out reference samples (coverage.py) replace the box-sampled estimate
+                row["coverage_of_W_d"] = round(cov["coverage_of_W_d"], 4)
+                row["coverage_se"] = round(cov["coverage_of_W_d_se"], 4)
+                row["near x0"] = round(cov["coverage_near_x0"], 4)
+                row["near xf"] = round(cov["coverage_near_xf"], 4)
             audit = (f or {}).get("torque_audit")
             if audit:
                 row.update({"exact max \|u\|/u_max at samples": round(audit["exact_sample_worst"] / st["u_max"], 5),
@@ -436,7 +442,7 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
     cells = cell_table(frame)
     t = tables(cells)
     facts = library_facts()
-    roles = sorted(set(cells.library_role))
+    roles = sorted(set(cells.library_role), key=lambda r: (r != "default", r))
     plots = out.parent / "plots"
     plots.mkdir(exist_ok=True)
     parts = ["# paamp-bench report\n",
@@ -488,8 +494,11 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
         parts += _section("Cells whose status, k or l differed between repeats", "",
                           unstable[["system", "label", "library_role", "status", "k_all", "l_all"]])
     parts += _section("Library statistics",
-                      "Stored at decompose time (`library-stats --save`): coverage is the fraction of W_d "
-                      "(uniform samples of the domain box) inside the union of polytopes, with its standard error. "
+                      "Stored at decompose time (`library-stats --save`): coverage is the fraction of a "
+                      "held-out reference sample of W_d (10 000 points, uniform on W_d in the domain box by exact "
+                      "box rejection, `results/reference/`) inside the union of polytopes, with its standard "
+                      "error; near x0 / xf: of reference points whose start (end) state is within 0.5 rad and "
+                      "1 rad/s of x0 (xf). "
                       "The exact columns are the oracle's (`certify.exact_torque_range`): the true max of |u| over "
                       "each polytope at the d sample times (what the certificate proves <= u_max) and at evenly "
                       "spaced times in [0, T] (exact at those times, not proved between them).",

@@ -48,3 +48,19 @@ def test_oracle_bounds_samples_is_attained_and_below_the_certificate(libraries, 
             w = worst_point(s, A, b, s.segment.sample_times[k], rng_.theta_hi[k])
             assert w is not None and np.all(A @ w <= b + 1e-7)
             assert s.segment.torque(w)[k] == pytest.approx(rng_.u_hi[k], abs=1e-6)
+
+
+def test_torque_audit_agrees_with_the_oracle_and_the_certificates(libraries):
+    from paamp_bench.certify import torque_audit
+    from paamp_bench.library import PolytopeLibrary
+
+    lib = libraries[3]
+    k = 4  # the first polytopes, as a library of their own
+    sub = PolytopeLibrary(lib.system, lib.A[:lib.row_start[k]], lib.b[:lib.row_start[k]], lib.row_start[:k + 1],
+                          lib.meta, certificates=lib.certificates[:k])
+    audit = torque_audit(sub, points_per_segment=11, workers=1)  # 11 even points: the sample times themselves
+    exact = max(exact_torque_range(lib.system, *lib.polytope(i)).worst for i in range(k))
+    assert audit["exact_sample_worst"] == pytest.approx(exact, abs=1e-12)
+    assert audit["exact_dense_worst"] == pytest.approx(exact, abs=1e-9)  # same times, same answer
+    assert audit["exact_sample_worst"] <= audit["certificate_max"] + 1e-9 <= lib.system.u_max + 1e-9
+    assert audit["polytopes_over_limit_at_samples"] == 0

@@ -1,0 +1,98 @@
+"""Coverage of W_d as a first-class statistic: committed reference samples and what a library covers.
+
+A reference sample is uniform on W_d inside the domain box, drawn by exact box rejection
+(W_d is 0.016-0.31 % of the box, so a vectorised draw of tens of millions of box points
+takes seconds). Two more are uniform on the parts of W_d whose segments start near x0
+(start state within 0.5 rad and 1 rad/s of x0: a sub-box of (q0, c_0)) or end near xf
+(end state within the same distances of xf: rejection on the end state). They are drawn
+once per system with a fixed seed, committed under `results/reference/`, and never used
+to build a library (held out): coverage is the fraction of each that the union of
+polytopes contains, with its binomial standard error.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .fsutil import atomic_write
+from .systems import X0_DEFAULT, XF_DEFAULT, System
+
+REFERENCE_DIR = Path(__file__).resolve().parent.parent / "results" / "reference"
+NEAR = (0.5, 1.0)  # rad, rad/s
+REFERENCE_SEED = 20261214
+REGIONS = ("all", "x0", "xf")
+
+
+def _end_state(system: System, omega: np.ndarray) -> np.ndarray:
+    return omega @ system.segment.HT.T
+
+
+def reference_sample(system: System, count: int, region: str = "all", seed: int = REFERENCE_SEED,
+                     batch: int = 1_000_000) -> tuple[np.ndarray, int]:
+    """(count uniform points of W_d in the region, box points drawn), by exact rejection."""
+    if region not in REGIONS:
+        raise InputError(f"region {region!r}: one of {REGIONS}")
+    rng = np.random.default_rng([seed, system.id, REGIONS.index(region)])
+    lo, hi = system.box_lower.copy(), system.box_upper.copy()
+    if region == "x0":  # the start state (q0, c_0) is the first two coordinates: a sub-box, still uniform
+        lo[:2] = np.maximum(lo[:2], np.asarray(X0_DEFAULT) - NEAR)
+        hi[:2] = np.minimum(hi[:2], np.asarray(X0_DEFAULT) + NEAR)
+    if region == "xf":  # the end velocity is c_{n-2}; the end angle is rejected below
+        lo[-1], hi[-1] = max(lo[-1], XF_DEFAULT[1] - NEAR[1]), min(hi[-1], XF_DEFAULT[1] + NEAR[1])
+    kept, drawn = [], 0
+    while sum(len(k) for k in kept) < count:
+        pts = lo + (hi - lo) * rng.random((batch, system.n))
+        drawn += batch
+        ok = system.feasible(pts)
+        if region == "xf":
+            ok &= np.abs(_end_state(system, pts)[:, 0] - XF_DEFAULT[0]) <= NEAR[0]
+        kept.append(pts[ok])
+    return np.vstack(kept)[:count], drawn
+
+
+def reference_path(system_id: int) -> Path:
+    return REFERENCE_DIR / f"system-{system_id}-wd.npz"
+
+
+def write_reference(system: System, count: int = 10_000) -> Path:
+    """Draw and save the three reference samples of a system (arrays all, x0, xf; meta JSON)."""
+    arrays, meta = {}, {"system": system.id, "seed": REFERENCE_SEED, "near": list(NEAR), "count": count}
+    for region in REGIONS:
+        arrays[region], drawn = reference_sample(system, count, region)
+        meta[f"{region}_box_points_drawn"] = drawn
+    REFERENCE_DIR.mkdir(parents=True, exist_ok=True)
+    path = reference_path(system.id)
+    atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays))
+    return path
+
+
+def load_reference(system: System) -> dict[str, np.ndarray]:
+    path = reference_path(system.id)
+    if not path.is_file():
+        raise InputError(f"{path}: no reference sample (python -m paamp_bench library-stats --system "
+                         f"{system.id} --save writes it)")
+    with np.load(path, allow_pickle=False) as data:
+        out = {k: data[k] for k in REGIONS}
+        meta = json.loads(str(data["meta"][()]))
+    if meta.get("system") != system.id or any(v.shape[1] != system.n for v in out.values()):
+        raise InputError(f"{path}: not the reference sample of system {system.id}")
+    return out
+
+
+def coverage(library, reference: dict[str, np.ndarray]) -> dict:
+    """Fraction of each reference sample inside the union of the library's polytopes, with standard errors."""
+    out = {}
+    for region, pts in reference.items():
+        inside = np.zeros(len(pts), dtype=bool)
+        for start in range(0, len(pts), 2000):
+            inside[start:start + 2000] = library.contains(pts[start:start + 2000]).any(axis=1)
+        p = float(inside.mean())
+        name = "coverage_of_W_d" if region == "all" else f"coverage_near_{region}"
+        out[name] = p
+        out[f"{name}_se"] = float(np.sqrt(p * (1 - p) / len(pts)))
+    out["reference_points"] = int(len(reference["all"]))
+    return out
