@@ -119,8 +119,10 @@ def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.
                 row["near xf"] = round(cov["coverage_near_xf"], 4)
             audit = (f or {}).get("torque_audit")
             if audit:
-                row.update({"exact max \|u\|/u_max at samples": round(audit["exact_sample_worst"] / st["u_max"], 5),
-                            f"exact max \|u\|/u_max, {audit['dense_points_per_segment']} times":
+                bar = "\\|"  # a literal | inside a Markdown table cell
+                row.update({f"exact max {bar}u{bar}/u_max at samples":
+                                round(audit["exact_sample_worst"] / st["u_max"], 5),
+                            f"exact max {bar}u{bar}/u_max, {audit['dense_points_per_segment']} times":
                                 round(audit["exact_dense_worst_ratio"], 4),
                             "polytopes over u_max between samples":
                                 f"{audit['polytopes_over_limit_dense']} of {audit['m']}"})
