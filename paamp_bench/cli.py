@@ -203,6 +203,19 @@ def cmd_solve(args) -> int:
     return 0 if result.status == "solved" else 1
 
 
+def cmd_direct(args) -> int:
+    from .direct import shortest_direct_horizon, write_direct
+
+    for sid in args.systems or sorted(SYSTEMS):
+        system = get_system(sid)
+        if args.save:
+            print(f"system {sid}: written to {write_direct(system, starts=args.starts, max_l=args.max_segments)}")
+            continue
+        r = shortest_direct_horizon(system, max_l=args.max_segments, starts=args.starts, scale=args.scale)
+        print(f"system {sid}: l = {r['l']} (lT = {r.get('lT')} s) at {args.scale:g} u_max, {r['seconds']} s")
+    return 0
+
+
 def cmd_run_all(args) -> int:
     import time
 
@@ -368,6 +381,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="method option, value in JSON (true, 9, \"log\"); repeatable")
     s.add_argument("--dense-check", action="store_true", help="report the torque excess between the samples")
     s.add_argument("--json", action="store_true", help="print the solution JSON (docs/formats.md)")
+
+    s = command("direct", "the shortest swing-up found directly on W_d, without a library (SLSQP multi-start)",
+                cmd_direct)
+    s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")],
+                   help="systems, comma-separated (default: all eight)")
+    s.add_argument("--starts", type=_positive_int("--starts"), default=30, help="random starts per horizon")
+    s.add_argument("--max-segments", type=_positive_int("--max-segments"), default=12, help="largest l tried")
+    s.add_argument("--scale", type=_finite_float("--scale"), default=1.0,
+                   help="torque limit as a fraction of u_max (ignored with --save, which stores 1 and 0.9)")
+    s.add_argument("--save", action="store_true",
+                   help="store the result for 1.0 and 0.9 u_max in results/reference/ (the report reads it)")
 
     s = command("run-all", "run the benchmark grid into result records, then write the report", cmd_run_all)
     s.add_argument("--grid", default="paper",

@@ -96,3 +96,17 @@ def coverage(library, reference: dict[str, np.ndarray]) -> dict:
         out[f"{name}_se"] = float(np.sqrt(p * (1 - p) / len(pts)))
     out["reference_points"] = int(len(reference["all"]))
     return out
+
+
+def direct_path(system_id: int) -> Path:
+    """Where `direct.write_direct` stores the direct-search horizon of a system."""
+    return REFERENCE_DIR / f"system-{system_id}-direct.json"
+
+
+def read_direct(system_id: int) -> dict | None:
+    """The stored direct-search result ({"scale_1": {...}, "scale_0.9": {...}}), or None."""
+    try:
+        return json.loads(direct_path(system_id).read_text())
+    except (OSError, ValueError):
+        return None
+
