@@ -245,8 +245,7 @@ def _audit_one(args) -> tuple[float, float]:
     from .systems import get_system
 
     system = get_system(system_id)
-    lp = PolytopeLP(A, b)
-    return exact_torque_range(system, A, b, lp=lp).worst, exact_torque_range(system, A, b, dense_times, lp).worst
+    return fast_torque_range(system, A, b)[0].worst, fast_torque_range(system, A, b, dense_times)[0].worst
 
 
 def torque_audit(library, points_per_segment: int = 51, workers: int | None = None) -> dict:
@@ -274,3 +273,108 @@ def torque_audit(library, points_per_segment: int = 51, workers: int | None = No
             "dense_points_per_segment": int(points_per_segment), "exact_dense_worst": float(at_dense.max()),
             "exact_dense_worst_ratio": float(at_dense.max() / u),
             "polytopes_over_limit_dense": int((at_dense > u * (1 + 1e-9)).sum()), "m": int(library.m)}
+
+
+# ---- the same oracle by one-dimensional branch-and-bound (few LPs) ----------------------------------
+class SliceLP:
+    """F(theta) = max{g . omega : A omega <= b, h . omega = theta} on one warm Highs object.
+
+    Only the equality row's bounds and the objective change between solves. The dual of the
+    equality row is a supergradient of the concave F (a subgradient of the convex min), which
+    is what the branch-and-bound below bounds F with.
+    """
+
+    def __init__(self, A: np.ndarray, b: np.ndarray):
+        import highspy
+
+        from .lp import INF, highs_lp, new_highs
+
+        self.m = len(b)
+        self.n = A.shape[1]
+        self.h = new_highs()
+        self.h.setOptionValue("presolve", "off")
+        rows = np.vstack([A, np.zeros(self.n)])
+        self.h.passModel(highs_lp(np.zeros(self.n), rows, np.concatenate([np.full(self.m, -INF), [0.0]]),
+                                  np.concatenate([b, [0.0]]), np.full(self.n, -INF), np.full(self.n, INF),
+                                  maximize=True))
+        self._cols = np.arange(self.n, dtype=np.int32)
+        self._optimal = highspy.HighsModelStatus.kOptimal
+
+    def set_direction(self, h: np.ndarray, g: np.ndarray) -> None:
+        """Load the slice row h and the objective g (maximised)."""
+        import scipy.sparse as sp
+
+        self.h.deleteRows(1, np.array([self.m], dtype=np.int32))
+        row = sp.csr_matrix(np.asarray(h, dtype=float)[None, :])
+        self.h.addRow(0.0, 0.0, row.nnz, row.indices.astype(np.int32), row.data)
+        self.h.changeColsCost(self.n, self._cols, np.asarray(g, dtype=float))
+
+    def value(self, theta: float) -> tuple[float, float]:
+        """(F(theta), a supergradient of F at theta)."""
+        self.h.changeRowBounds(self.m, float(theta), float(theta))
+        self.h.run()
+        if self.h.getModelStatus() != self._optimal:
+            raise ValueError(f"slice LP at q = {theta}: {self.h.modelStatusToString(self.h.getModelStatus())}")
+        info = self.h.getInfo()
+        return float(info.objective_function_value), float(self.h.getSolution().row_dual[self.m])
+
+
+def _slice_max(value, lo: float, hi: float, inertia: float, gravity: float, tol: float) -> tuple[float, float, int]:
+    """max over [lo, hi] of inertia F + gravity sin for concave F known through value(theta) -> (F, slope).
+
+    Branch-and-bound on theta: on [l, r] the two tangents at l and r bound F from above (a tent),
+    whose exact maximum with the sine (chain_extreme) bounds the interval; an interval whose bound
+    is within tol of the best value found is closed. Returns (max, argmax, LPs solved)."""
+    def phi(theta, F):
+        return inertia * F + gravity * np.sin(theta)
+
+    ends = {lo: value(lo), hi: value(hi)} if hi > lo else {lo: value(lo)}
+    lps = len(ends)
+    best_theta = max(ends, key=lambda t: phi(t, ends[t][0]))
+    best = phi(best_theta, ends[best_theta][0])
+    if hi <= lo:
+        return best, best_theta, lps
+    stack = [(lo, hi)]
+    while stack:
+        l, r = stack.pop()
+        (Fl, sl), (Fr, sr) = ends[l], ends[r]
+        # the tangents' meeting point (inside [l, r] since F is concave); parallel tangents: the chord
+        meet = l if abs(sl - sr) < 1e-14 else min(max((Fr - Fl + sl * l - sr * r) / (sl - sr), l), r)
+        tent = np.array([[l, Fl], [meet, min(Fl + sl * (meet - l), Fr + sr * (meet - r))], [r, Fr]])
+        tent = tent[np.concatenate([[True], np.diff(tent[:, 0]) > 0])]
+        bound, theta = chain_extreme(tent, inertia, gravity, True)
+        if bound <= best + tol or r - l < 1e-12:
+            continue
+        theta = min(max(theta, l + 1e-9 * (r - l)), r - 1e-9 * (r - l))  # split strictly inside
+        ends[theta] = value(theta)
+        lps += 1
+        v = phi(theta, ends[theta][0])
+        if v > best:
+            best, best_theta = v, theta
+        stack += [(l, theta), (theta, r)]
+    return best, best_theta, lps
+
+
+def fast_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray | None = None,
+                      tol: float = 1e-9) -> tuple[TorqueRange, int]:
+    """exact_torque_range by one-dimensional branch-and-bound on q(t): the same extremes within `tol`
+    (Nm), with a handful of slice LPs per time instead of the whole shadow. Returns (range, LPs)."""
+    seg = system.segment
+    p = seg.pendulum
+    times = seg.sample_times if times is None else np.asarray(times, dtype=float)
+    H, G = seg.q_rows(times), seg.qdd_rows(times)
+    box = PolytopeLP(A, b)
+    qlo, qhi = box.ranges(H)
+    lps = 2 * len(times)
+    sl = SliceLP(A, b)
+    out = np.empty((4, len(times)))
+    for k in range(len(times)):
+        lo, hi = float(qlo[k]), float(qhi[k])
+        sl.set_direction(H[k], G[k])
+        # min u = -max(-I qdd - G sin q) = -max(I (-qdd) + G sin(-q)): the same search on (-q, -qdd)
+        out[0, k], out[1, k], n1 = _slice_max(sl.value, lo, hi, p.inertia, p.gravity_torque, tol)
+        sl.set_direction(-H[k], -G[k])
+        v, th, n2 = _slice_max(sl.value, -hi, -lo, p.inertia, p.gravity_torque, tol)
+        out[2, k], out[3, k] = -v, -th
+        lps += n1 + n2
+    return TorqueRange(times, out[0], out[1], out[2], out[3]), lps

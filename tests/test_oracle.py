@@ -60,7 +60,26 @@ def test_torque_audit_agrees_with_the_oracle_and_the_certificates(libraries):
                           lib.meta, certificates=lib.certificates[:k])
     audit = torque_audit(sub, points_per_segment=11, workers=1)  # 11 even points: the sample times themselves
     exact = max(exact_torque_range(lib.system, *lib.polytope(i)).worst for i in range(k))
-    assert audit["exact_sample_worst"] == pytest.approx(exact, abs=1e-12)
-    assert audit["exact_dense_worst"] == pytest.approx(exact, abs=1e-9)  # same times, same answer
+    assert audit["exact_sample_worst"] == pytest.approx(exact, abs=1e-8)  # the branch-and-bound oracle
+    assert audit["exact_dense_worst"] == pytest.approx(exact, abs=1e-8)  # same times, same answer
     assert audit["exact_sample_worst"] <= audit["certificate_max"] + 1e-9 <= lib.system.u_max + 1e-9
     assert audit["polytopes_over_limit_at_samples"] == 0
+
+
+@pytest.mark.parametrize("system_id", [2, 5, 7])
+def test_branch_and_bound_oracle_equals_the_shadow_oracle_with_fewer_lps(libraries, system_id, rng):
+    from paamp_bench.certify import fast_torque_range
+
+    lib = libraries[system_id]
+    s = lib.system
+    times = np.concatenate([s.segment.sample_times, rng.uniform(0, s.T, 5)])
+    for i in rng.choice(lib.m, 4, replace=False):
+        A, b = lib.polytope(int(i))
+        exact = exact_torque_range(s, A, b, times)
+        fast, lps = fast_torque_range(s, A, b, times)
+        assert np.allclose(fast.u_hi, exact.u_hi, atol=1e-8) and np.allclose(fast.u_lo, exact.u_lo, atol=1e-8)
+        # the argmax is a real maximiser: a witness there attains the value
+        k = int(np.argmax(fast.u_hi))
+        w = worst_point(s, A, b, times[k], fast.theta_hi[k])
+        assert s.segment.torque(w, times[k:k + 1])[0] == pytest.approx(fast.u_hi[k], abs=1e-6)
+        assert lps < 30 * len(times)
