@@ -309,6 +309,38 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "decompositions": table_decompositions(cells)}
 
 
+# The report's table sections in order: (table name in tables(), heading, one explanatory paragraph).
+SECTIONS = (
+    ("ii", "Table II: sequence-then-solve (paper Algorithm 1), ours beside the paper's",
+     "t_solve covers candidate pops and LP checks until the first admissible sequence (paper Table II); `1 LP` "
+     "is the median time of that sequence's LP alone, timed in the same run; t_init (G_full and walk generator) "
+     "is reported apart."),
+    ("iii", "Table III: the heuristic's effect (l_max 1 vs 9)", ""),
+    ("precondition", "The runtime pre-condition (paper Sec. IV-A), beside the paper's configuration", ""),
+    ("formulations", "Formulations on the same libraries",
+     f"Shifted geometric mean over the systems with a {SHIFT_MS:g} ms shift; an unsolved cell counts at its time "
+     "limit. sts is the paper's configuration (l_max 9)."),
+    ("horizons", "Horizons: proved minimal l (MILPs, bnb) against the l sts found", ""),
+    ("support_rows", "Big-M: what the support rows earn",
+     "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si for d in "
+     "[I; H(0); H(T)] (see `paamp_bench/builder.py`); `off` is the textbook big-M, same per-row M, same backend."),
+    ("reference", "The Pyomo GDP references beside the direct builder",
+     "The same problem written readably (a Disjunct per segment and polytope, gdp.bigm / gdp.hull, HiGHS via "
+     "appsi); its build (Pyomo model and transformation) is apart from t_solve. The twin is the direct builder's "
+     "model of the same form in highspy (big-M with its support rows)."),
+    ("effort", "Minimum effort at the minimal horizon",
+     "objective=effort: min sum |c_{k+1} - c_k| (an upper bound on the integral of |qdd|), solved after the "
+     "horizon sweep's feasibility solves; t_solve includes both. The last columns are the same method's "
+     "feasibility run."),
+    ("bnb_rules", "Branch-and-bound: what each rule earns",
+     "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
+     "relax off)."),
+    ("decompositions", "The libraries on the same queries",
+     "`default`: the IRIS-NP sphere variant (paper Sec. V-B), certified by band cuts; `certified-band`: built "
+     "certified from the linear torque bounds around each seed."),
+)
+
+
 # ---- plots --------------------------------------------------------------------------------------
 def _save(fig, path: Path) -> Path:
     import matplotlib.pyplot as plt
@@ -463,38 +495,10 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
              "u_max; `python -m paamp_bench direct`): an upper bound on the true minimal horizon, beside "
              "which a library's proved minimal l shows what the decomposition costs.\n",
              _md(table_systems(facts)), ""]
-    parts += _section("Table II: sequence-then-solve (paper Algorithm 1), ours beside the paper's",
-                      "t_solve covers candidate pops and LP checks until the first admissible sequence (paper "
-                      "Table II); `1 LP` is the median time of that sequence's LP alone, timed in the same run; "
-                      "t_init (G_full and walk generator) is reported apart.", t["ii"])
-    parts += _section("Table III: the heuristic's effect (l_max 1 vs 9)", "", t["iii"])
-    parts += _section("The runtime pre-condition (paper Sec. IV-A), beside the paper's configuration", "",
-                      t["precondition"])
-    parts += _section("Formulations on the same libraries",
-                      f"Shifted geometric mean over the systems with a {SHIFT_MS:g} ms shift; an unsolved cell "
-                      "counts at its time limit. sts is the paper's configuration (l_max 9).", t["formulations"])
-    parts += [_md(t["formulations_detail"]), ""]
-    parts += _section("Horizons: proved minimal l (MILPs, bnb) against the l sts found", "", t["horizons"])
-    parts += _section("Big-M: what the support rows earn",
-                      "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si "
-                      "for d in [I; H(0); H(T)] (see `paamp_bench/builder.py`); `off` is the textbook big-M, "
-                      "same per-row M, same backend.", t["support_rows"])
-    parts += _section("The Pyomo GDP references beside the direct builder",
-                      "The same problem written readably (a Disjunct per segment and polytope, gdp.bigm / "
-                      "gdp.hull, HiGHS via appsi); its build (Pyomo model and transformation) is apart from "
-                      "t_solve. The twin is the direct builder's model of the same form in highspy (big-M with "
-                      "its support rows).", t["reference"])
-    parts += _section("Minimum effort at the minimal horizon",
-                      "objective=effort: min sum |c_{k+1} - c_k| (an upper bound on the integral of |qdd|), "
-                      "solved after the horizon sweep's feasibility solves; t_solve includes both. The last "
-                      "columns are the same method's feasibility run.", t["effort"])
-    parts += _section("Branch-and-bound: what each rule earns",
-                      "Each row switches rules off (or the hull relaxation on) against the default "
-                      "(graph, distance, prefix on; relax off).", t["bnb_rules"])
-    parts += _section("The libraries on the same queries",
-                      "`default`: the IRIS-NP sphere variant (paper Sec. V-B), certified by band cuts; "
-                      "`certified-band`: built certified from the linear torque bounds around each seed.",
-                      t["decompositions"])
+    for key, title, note in SECTIONS:
+        parts += _section(title, note, t[key])
+        if key == "formulations":
+            parts += [_md(t["formulations_detail"]), ""]
     tr, ph, pp = plot_trajectories(cells, plots), plot_phase(cells, facts, plots), plot_performance_profile(cells,
                                                                                                            plots)
     parts += ["## Plots\n"]
