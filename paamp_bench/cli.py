@@ -160,7 +160,7 @@ def _options(args) -> dict:
             opts[key] = json.loads(value)
         except json.JSONDecodeError:
             opts[key] = value
-    if args.lmax is not None:
+    if getattr(args, "lmax", None) is not None:
         opts["lmax"] = args.lmax
     if getattr(args, "precondition", False):
         opts["precondition"] = True
@@ -213,6 +213,17 @@ def cmd_direct(args) -> int:
             continue
         r = shortest_direct_horizon(system, max_l=args.max_segments, starts=args.starts, scale=args.scale)
         print(f"system {sid}: l = {r['l']} (lT = {r.get('lT')} s) at {args.scale:g} u_max, {r['seconds']} s")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import export_instance
+
+    manifest = export_instance(_load(args), args.method, args.horizon, args.x0, args.xf, args.format,
+                               Path(args.out), _options(args))
+    print(f"{manifest['kind']} of {manifest['method']} on system {args.system}, l = {manifest['horizon']}: "
+          f"{manifest['rows']} rows x {manifest['columns']['total']} columns ({manifest['binaries']} binaries) "
+          f"-> {manifest['file']} (+ .json manifest; known answer: {manifest['known_answer'] or 'not proved'})")
     return 0
 
 
@@ -392,6 +403,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torque limit as a fraction of u_max (ignored with --save, which stores 1 and 0.9)")
     s.add_argument("--save", action="store_true",
                    help="store the result for 1.0 and 0.9 u_max in results/reference/ (the report reads it)")
+
+    s = command("export", "write the exact model a method solves (MPS or LP) with a JSON manifest", cmd_export)
+    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--method", required=True, help="a builder MILP (bigm-highs, hull-scip, ...) or sts")
+    s.add_argument("--horizon", type=_positive_int("--horizon"), help="segments l (MILPs; sts uses its plan's)")
+    s.add_argument("--format", default="mps", choices=["mps", "lp"], help="file format")
+    s.add_argument("--out", required=True, help="output file (the format's suffix is added if missing)")
+    s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
+    s.add_argument("--x0", nargs=2, type=_finite_float("--x0"), default=list(X0_DEFAULT), metavar=("Q", "QD"),
+                   help="start state (rad, rad/s)")
+    s.add_argument("--xf", nargs=2, type=_finite_float("--xf"), default=list(XF_DEFAULT), metavar=("Q", "QD"),
+                   help="goal state (rad, rad/s)")
+    s.add_argument("--option", action="append", metavar="KEY=VALUE", help="method option (JSON value); repeatable")
 
     s = command("run-all", "run the benchmark grid into result records, then write the report", cmd_run_all)
     s.add_argument("--grid", default="paper",

@@ -1,0 +1,61 @@
+"""Exported instances solve, read back by highspy from the file, to the answer of the method that wrote them."""
+
+import json
+
+import highspy
+import numpy as np
+import pytest
+
+from paamp_bench.cli import main
+from paamp_bench.lp import new_highs
+from paamp_bench.verify import verify_plan
+
+X0, XF = [0.0, 0.0], [np.pi, 0.0]
+
+
+def _solve_file(path):
+    h = new_highs()
+    assert h.readModel(str(path)) != highspy.HighsStatus.kError
+    h.setOptionValue("mip_rel_gap", 0.0)
+    h.run()
+    return h
+
+
+@pytest.mark.parametrize("fmt", ["mps", "lp"])
+def test_exported_milp_reproduces_the_minimal_horizon(libraries, tmp_path, fmt):
+    lib = libraries[3]
+    for l, expected in ((3, highspy.HighsModelStatus.kInfeasible), (4, highspy.HighsModelStatus.kOptimal)):
+        out = tmp_path / f"s3-l{l}"
+        assert main(["export", "--system", "3", "--method", "bigm-highs", "--horizon", str(l), "--format", fmt,
+                     "--out", str(out)]) == 0
+        manifest = json.loads((tmp_path / f"s3-l{l}.{fmt}.json").read_text())
+        assert manifest["library_sha256"] == lib.sha256 and manifest["horizon"] == l
+        h = _solve_file(tmp_path / f"s3-l{l}.{fmt}")
+        assert h.getModelStatus() == expected
+        if expected == highspy.HighsModelStatus.kOptimal:
+            x = np.asarray(h.getSolution().col_value)
+            W = x[: manifest["columns"]["omega"][1]].reshape(l, lib.n)
+            z = x[manifest["columns"]["z"][0]: manifest["columns"]["z"][1]].reshape(l, lib.m)
+            assert verify_plan(lib, X0, XF, z.argmax(axis=1), W).ok
+
+
+def test_exported_sequence_lp_is_the_plan_of_sts(libraries, tmp_path):
+    lib = libraries[8]
+    assert main(["export", "--system", "8", "--method", "sts", "--out", str(tmp_path / "sts")]) == 0
+    manifest = json.loads((tmp_path / "sts.mps.json").read_text())
+    h = _solve_file(tmp_path / "sts.mps")
+    assert h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+    W = np.asarray(h.getSolution().col_value).reshape(manifest["horizon"], lib.n)
+    assert verify_plan(lib, X0, XF, manifest["sequence"], W).ok
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--method", "gdp-bigm-highs", "--horizon", "3"], "builder twin"),
+    (["--method", "bigm-highs"], "--horizon L"),
+    (["--method", "bnb", "--horizon", "3"], "export writes the builder's MILPs"),
+    (["--method", "bigm-highs", "--horizon", "3", "--option", "support_rows=1"], "support_rows must be true or false"),
+])
+def test_bad_export_requests_are_exit_2(args, needle, tmp_path, capsys):
+    assert main(["export", "--system", "8", "--out", str(tmp_path / "x"), *args]) == 2
+    assert needle in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
