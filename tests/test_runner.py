@@ -193,12 +193,24 @@ def test_sigkill_midway_loses_nothing_and_the_next_run_takes_over(tmp_path):
     proc.wait()
     first = {n: (work / n).read_bytes() for n in records_in(work)}
     assert 3 <= len(first) < 12
-    assert list((work / "leases").glob("*.lease"))  # the killed runner's claim is left behind
+    # whatever the kill left, make sure an unexpired claim of the dead runner stands on an unfinished cell
+    import socket
+
+    from paamp_bench.records import record_file_name
+    from paamp_bench.runner import ProvenanceOf
+
+    prov = ProvenanceOf()
+    names = [record_file_name(c.key, prov(c.key), c.repeat) for c in expand(load_grid(str(cfg)))]
+    todo = [n for n in names if n not in first]
+    (work / "leases").mkdir(exist_ok=True)
+    (work / "leases" / f"{todo[0]}.lease").write_text(json.dumps(
+        {"host": socket.gethostname(), "pid": proc.pid, "token": "dead", "expires": time.time() + 3600}))
     done = _cli("run-all", "--grid", str(cfg), "--results", str(work), "--no-report", "--workers", "1")
     assert done.returncode == 0, done.stderr
     final = read_records(work)
     assert len(final) == len({(r.key, r.repeat) for r in final}) == 12
     assert all((work / n).read_bytes() == b for n, b in first.items())  # finished records untouched
+    assert not list((work / "leases").glob("*.lease"))  # the dead runner's claims were taken over
 
 
 # ---- faults: a method that raises, hangs or kills its process -----------------------------------
