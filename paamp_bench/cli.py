@@ -328,6 +328,15 @@ class _Help(argparse.RawDescriptionHelpFormatter):
         return f"{text} (default: {action.default})"
 
 
+def _query_args(s: argparse.ArgumentParser) -> None:
+    """The query (x0, xf) and the library, as solve and export take them."""
+    s.add_argument("--x0", nargs=2, type=_finite_float("--x0"), default=list(X0_DEFAULT), metavar=("Q", "QD"),
+                   help="start state (rad, rad/s)")
+    s.add_argument("--xf", nargs=2, type=_finite_float("--xf"), default=list(XF_DEFAULT), metavar=("Q", "QD"),
+                   help="goal state (rad, rad/s)")
+    s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m paamp_bench", formatter_class=_Help,
                 description="PAAMP benchmark: polytope libraries, sequence-then-solve, MILPs, branch-and-bound.",
@@ -383,11 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-prune", action="store_true", help="sts: keep edges below the mean volume")
     s.add_argument("--time-limit", type=_finite_float("--time-limit"), default=60.0,
                    help="seconds of solve time (the MILPs' budget for t_solve)")
-    s.add_argument("--x0", nargs=2, type=_finite_float("--x0"), default=list(X0_DEFAULT), metavar=("Q", "QD"),
-                   help="start state (rad, rad/s)")
-    s.add_argument("--xf", nargs=2, type=_finite_float("--xf"), default=list(XF_DEFAULT), metavar=("Q", "QD"),
-                   help="goal state (rad, rad/s)")
-    s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
+    _query_args(s)
     s.add_argument("--option", action="append", metavar="KEY=VALUE",
                    help="method option, value in JSON (true, 9, \"log\"); repeatable")
     s.add_argument("--dense-check", action="store_true", help="report the torque excess between the samples")
@@ -410,11 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--horizon", type=_positive_int("--horizon"), help="segments l (MILPs; sts uses its plan's)")
     s.add_argument("--format", default="mps", choices=["mps", "lp"], help="file format")
     s.add_argument("--out", required=True, help="output file (the format's suffix is added if missing)")
-    s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
-    s.add_argument("--x0", nargs=2, type=_finite_float("--x0"), default=list(X0_DEFAULT), metavar=("Q", "QD"),
-                   help="start state (rad, rad/s)")
-    s.add_argument("--xf", nargs=2, type=_finite_float("--xf"), default=list(XF_DEFAULT), metavar=("Q", "QD"),
-                   help="goal state (rad, rad/s)")
+    _query_args(s)
     s.add_argument("--option", action="append", metavar="KEY=VALUE", help="method option (JSON value); repeatable")
 
     s = command("run-all", "run the benchmark grid into result records, then write the report", cmd_run_all)

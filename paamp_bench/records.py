@@ -287,22 +287,18 @@ def _dtype(hint) -> str:
     return "object"  # dicts, lists, tuples: kept as Python objects, exported as JSON text
 
 
-def _hints(cls) -> dict:
-    return typing.get_type_hints(cls)
-
-
 def schema() -> dict[str, str]:
     """Column -> dtype of the Results table, in order: key, repeat, provenance, run facts, result."""
     cols: dict[str, str] = {"key": "string"}
-    for name, hint in _hints(CellKey).items():
+    for name, hint in typing.get_type_hints(CellKey).items():
         cols[name] = _dtype(hint)
     cols["repeat"] = "Int64"
-    for name, hint in _hints(Provenance).items():
+    for name, hint in typing.get_type_hints(Provenance).items():
         cols[name] = _dtype(hint)
-    rec = _hints(Record)
+    rec = typing.get_type_hints(Record)
     for name in RUN_FIELDS:
         cols[name] = _dtype(rec[name])
-    for name, hint in _hints(Result).items():
+    for name, hint in typing.get_type_hints(Result).items():
         if name not in RESULT_IN_KEY:
             cols[name] = _dtype(hint)
     return cols
