@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .certificate import chain_extreme
+from .certificate import convex_chain as _chain
 from .lp import PolytopeLP
 from .systems import System
 
@@ -160,51 +162,6 @@ class TorqueRange:
         return float(np.max(np.maximum(self.u_hi, -self.u_lo)))
 
 
-def _chain(points: np.ndarray, upper: bool) -> np.ndarray:
-    """The upper (or lower) convex chain of 2-D points, left to right (Andrew's monotone chain)."""
-    sign = 1.0 if upper else -1.0
-    pts = points[np.lexsort((sign * points[:, 1], points[:, 0]))][::-1]  # by x, best y first within an x
-    pts = pts[np.unique(pts[:, 0], return_index=True)[1]]  # one point per x: the highest (lowest)
-    out: list[np.ndarray] = []
-    for p in pts:
-        while len(out) >= 2:
-            (ax, ay), (bx, by) = out[-2], out[-1]
-            cross = (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax)
-            if sign * cross >= 0:  # b is not strictly outside the chord a-p: drop it
-                out.pop()
-            else:
-                break
-        out.append(p)
-    return np.array(out)
-
-
-def chain_extreme(chain: np.ndarray, inertia: float, gravity: float, upper: bool) -> tuple[float, float]:
-    """max (upper) or min (lower) of inertia F(theta) + gravity sin(theta) along a piecewise-linear chain.
-
-    On a piece of slope s the derivative is inertia s + gravity cos(theta): the extremes sit at the ends
-    of the piece or where cos(theta) = -inertia s / gravity, theta = +-arccos(.) + 2 pi j inside the
-    piece (a piece may be wider than 2 pi). Returns (value, theta)."""
-    sign = 1.0 if upper else -1.0
-    best_val, best_theta = -np.inf, np.nan
-    th, F = chain[:, 0], chain[:, 1]
-    vals = sign * (inertia * F + gravity * np.sin(th))
-    i = int(np.argmax(vals))
-    best_val, best_theta = float(vals[i]), float(th[i])
-    for (a, fa), (b, fb) in zip(chain[:-1], chain[1:]):
-        s = (fb - fa) / (b - a)
-        c = -inertia * s / gravity
-        if abs(c) > 1.0:
-            continue  # monotone on the piece: the ends decide
-        base = np.arccos(c)
-        for j in range(int(np.floor(a / (2 * np.pi))) - 1, int(np.ceil(b / (2 * np.pi))) + 1):
-            for theta in (base + 2 * np.pi * j, -base + 2 * np.pi * j):
-                if a < theta < b:
-                    v = sign * (inertia * (fa + s * (theta - a)) + gravity * np.sin(theta))
-                    if v > best_val:
-                        best_val, best_theta = float(v), float(theta)
-    return sign * best_val, best_theta
-
-
 def exact_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray | None = None,
                        lp: PolytopeLP | None = None) -> TorqueRange:
     """The exact max and min of u(t, omega) over P = {A omega <= b} at each time (default: the samples).
@@ -313,6 +270,9 @@ class SliceLP:
         """(F(theta), a supergradient of F at theta)."""
         self.h.changeRowBounds(self.m, float(theta), float(theta))
         self.h.run()
+        if self.h.getModelStatus() != self._optimal:  # a warm start can fail at a range's very end: cold
+            self.h.clearSolver()
+            self.h.run()
         if self.h.getModelStatus() != self._optimal:
             raise ValueError(f"slice LP at q = {theta}: {self.h.modelStatusToString(self.h.getModelStatus())}")
         info = self.h.getInfo()
@@ -369,7 +329,13 @@ def fast_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
     sl = SliceLP(A, b)
     out = np.empty((4, len(times)))
     for k in range(len(times)):
-        lo, hi = float(qlo[k]), float(qhi[k])
+        # pull the ends in by 1e-8 of the range: the range LPs are exact only to the solver's feasibility
+        # tolerance, and at the very ends the slice LP can then be infeasible (F is Lipschitz there,
+        # so the extremes move by about 1e-8 times its slope)
+        pad = 1e-8 * max(1.0, float(qhi[k] - qlo[k]))
+        lo, hi = float(qlo[k]) + pad, float(qhi[k]) - pad
+        if hi < lo:
+            lo = hi = 0.5 * float(qlo[k] + qhi[k])
         sl.set_direction(H[k], G[k])
         # min u = -max(-I qdd - G sin q) = -max(I (-qdd) + G sin(-q)): the same search on (-q, -qdd)
         out[0, k], out[1, k], n1 = _slice_max(sl.value, lo, hi, p.inertia, p.gravity_torque, tol)
@@ -378,3 +344,215 @@ def fast_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
         out[2, k], out[3, k] = -v, -th
         lps += n1 + n2
     return TorqueRange(times, out[0], out[1], out[2], out[3]), lps
+
+
+# ---- the stored certificate (paamp_bench/certificate.py checks it) -----------------------------------
+def _support_with_duals(lp: PolytopeLP, c: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(max c . omega over P, multipliers y >= 0 with A^T y = c and b^T y = that max, the argmax)."""
+    status, value, x = lp.maximise(c)
+    if status != "optimal":
+        raise ValueError(f"support LP {status}")
+    dual = np.asarray(lp.h.getSolution().row_dual, dtype=float)
+    # HiGHS' sign convention depends on the sense; take the sign that reproduces c, then drop dust
+    y = dual if np.linalg.norm(lp.A.T @ dual - c) <= np.linalg.norm(lp.A.T @ dual + c) else -dual
+    y = np.where(y > 1e-13, y, 0.0)
+    # polish on the support (a basis has at most n rows): solve A_S^T y_S = c, so the residual that the
+    # check must absorb is rounding, not the simplex's dual tolerance
+    S = np.flatnonzero(y)
+    if len(S):
+        y_S = np.linalg.lstsq(lp.A[S].T, c, rcond=None)[0]
+        if np.all(y_S >= 0) and np.linalg.norm(lp.A[S].T @ y_S - c) < np.linalg.norm(lp.A.T @ y - c):
+            y = np.zeros_like(y)
+            y[S] = y_S
+    return value, y, x
+
+
+def shadow_lines(A: np.ndarray, b: np.ndarray, S: np.ndarray, lp: PolytopeLP,
+                 tol: float = 1e-9) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The edges of P's exact shadow S P (2 x n map S) as (outward unit normal nu, multipliers y):
+    support-function refinement as in `graph.project_polygon`, where the LP that confirms an edge
+    (its normal's support adds no vertex) also gives the edge's multipliers."""
+    from .graph import _convex_hull_2d
+
+    pts, confirmed = [], {}
+    for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        d = np.array([np.cos(a), np.sin(a)])
+        _, _, x = lp.maximise(S.T @ d)
+        pts.append(S @ x)
+    for _ in range(200):
+        hull = _convex_hull_2d(np.array(pts))
+        grew = False
+        edges = {}
+        for p0, p1 in zip(hull, np.roll(hull, -1, axis=0)):
+            key = (round(p0[0], 12), round(p0[1], 12), round(p1[0], 12), round(p1[1], 12))
+            e = p1 - p0
+            normal = np.array([e[1], -e[0]])
+            if np.linalg.norm(normal) < 1e-12:
+                continue
+            normal /= np.linalg.norm(normal)
+            if key not in confirmed:
+                value, y, x = _support_with_duals(lp, S.T @ normal)
+                if value > normal @ p0 + tol:
+                    pts.append(S @ x)
+                    grew = True
+                    continue
+                confirmed[key] = (normal, y)
+            edges[key] = confirmed[key]
+        if not grew:
+            return list(edges.values())
+    raise ValueError("shadow refinement did not converge in 200 rounds")
+
+
+def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray | None = None,
+                       prune: bool = True) -> list[tuple[float, np.ndarray, float, np.ndarray]]:
+    """Certificate lines of one polytope: per time, the edges of its exact shadow (their outward normals,
+    offsets and LP multipliers), then, if `prune`, fewer lines while the polygon stays bounded and keeps
+    three quarters of its torque slack (every second line at once while that works, then one by one).
+    Returns (t, normal, offset, y) per line."""
+    from .certificate import lines_to_vertices, polygon_torque_range, positively_spanning
+
+    seg = system.segment
+    p = seg.pendulum
+    times = seg.sample_times if times is None else np.asarray(times, dtype=float)
+    lp = PolytopeLP(A, b)
+    box = np.maximum(np.abs(system.box_lower), np.abs(system.box_upper))
+    out = []
+    for t, h, g in zip(times, seg.q_rows(times), seg.qdd_rows(times)):
+        S = np.vstack([h, g])
+        lines = []
+        for nu, y in shadow_lines(A, b, S, lp):
+            # the offset the check will prove: b^T y plus what the residual can change over the box
+            offset = float(b @ y + np.abs(A.T @ y - S.T @ nu) @ box)
+            lines.append((nu, offset + 1e-12 * (1.0 + abs(offset)), y))
+
+        def worst(subset):
+            N = np.array([lines[i][0] for i in subset])
+            if not positively_spanning(N):
+                return np.inf
+            hi, _, lo, _ = polygon_torque_range(lines_to_vertices(N, np.array([lines[i][1] for i in subset])),
+                                                p.inertia, p.gravity_torque)
+            return max(hi, -lo)
+
+        keep = list(range(len(lines)))
+        full = worst(keep)
+        if prune and full <= system.u_max:
+            allowed = system.u_max - 0.75 * (system.u_max - full)
+            for parity in (1, 0, 1, 0):
+                trial = [j for n, j in enumerate(keep) if n % 2 != parity]
+                if len(trial) >= 3 and worst(trial) <= allowed:
+                    keep = trial
+            for i in list(keep):
+                trial = [j for j in keep if j != i]
+                if worst(trial) <= allowed:
+                    keep = trial
+        out += [(float(t), lines[i][0], lines[i][1], lines[i][2]) for i in keep]
+    return out
+
+
+def _derive_job(args):
+    system_id, A, b, times = args
+    from .systems import get_system
+
+    return derive_certificate(get_system(system_id), A, b, times)
+
+
+def library_certificate(library, times: np.ndarray | None = None, workers: int | None = None,
+                        progress: bool | None = None):
+    """The Certificate of a whole library (every polytope at `times`, default the samples)."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .certificate import Certificate
+    from .progress import progress_bar
+
+    jobs = [(library.system.id, A, b, times) for A, b in library.polytopes()]
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    desc = f"certificate system {library.system.id}"
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            per = list(progress_bar(pool.map(_derive_job, jobs, chunksize=2), total=len(jobs), desc=desc,
+                                    enable=progress))
+    else:
+        per = [_derive_job(j) for j in progress_bar(jobs, total=len(jobs), desc=desc, enable=progress)]
+    poly, time_, normal, offset, yl, yr, yv = [], [], [], [], [], [], []
+    for i, lines in enumerate(per):
+        start = int(library.row_start[i])
+        for t, nu, c, y in lines:
+            nz = np.flatnonzero(y)
+            yl.append(np.full(len(nz), len(offset)))
+            yr.append(start + nz)
+            yv.append(y[nz])
+            poly.append(i)
+            time_.append(t)
+            normal.append(nu)
+            offset.append(c)
+    return Certificate(np.array(poly, dtype=np.int64), np.array(time_), np.array(normal), np.array(offset),
+                       np.concatenate(yl).astype(np.int64), np.concatenate(yr).astype(np.int64),
+                       np.concatenate(yv))
+
+
+# ---- continuous time: between the certified times ----------------------------------------------------
+def _bernstein_to_interval(degree: int, a: float, b: float) -> np.ndarray:
+    """Matrix R with local Bernstein coefficients = R @ global ones, for p(s) restricted to s in [a, b]
+    and re-parameterised by u in [0, 1] (exact for polynomials of this degree)."""
+    from .model import bernstein
+
+    u = np.linspace(0.0, 1.0, degree + 1)
+    return np.linalg.solve(bernstein(degree, u), bernstein(degree, a + (b - a) * u))
+
+
+def _derivative_coefficients(system: System) -> list[np.ndarray]:
+    """Rows giving the Bernstein coefficients (in s = t / T) of q', q'', q''', q'''' from omega:
+    q' = sum_i c_i b_{i,N}(s) and d/dt of a degree-p Bernstein form is p/T times its differences."""
+    n, N, T = system.n, system.segment.degree, system.T
+    C = np.zeros((N + 1, n))
+    C[:, 1:] = np.eye(N + 1)
+    out = [C]
+    for p in range(N, max(N - 3, 0), -1):
+        prev = out[-1]
+        out.append(p / T * (prev[1:] - prev[:-1]))
+    while len(out) < 4:
+        out.append(np.zeros((1, n)))  # a derivative beyond the degree is 0
+    return out
+
+
+def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray,
+                     at_times: np.ndarray) -> tuple[float, np.ndarray]:
+    """A proved bound on max over t in [0, T] and omega in P of |u(t, omega)|, from proved bounds at
+    sorted times 0 = t_0 < ... < t_J = T.
+
+    On [t_j, t_j+1] (length D), u minus its linear interpolant is at most D^2/8 max |u''| (the
+    interpolation error bound), and u'' = m l^2 q'''' + m g l (cos q qdd - sin q qd^2), so
+    |u''| <= m l^2 max|q''''| + m g l (max|qdd| + max qd^2). Each max over P and the interval is
+    bounded by the largest |Bernstein coefficient| of that derivative restricted to the interval
+    (the convex-hull property), each coefficient's range over P being two LPs. Returns (the bound,
+    the bound per interval)."""
+    p = system.pendulum
+    times = np.asarray(times, dtype=float)
+    if times[0] > 1e-12 or abs(times[-1] - system.T) > 1e-12 or np.any(np.diff(times) <= 0):
+        raise ValueError("times must be sorted and span [0, T]")
+    lp = PolytopeLP(A, b)
+    rows = _derivative_coefficients(system)  # q', q'', q''', q''''
+    per = np.empty(len(times) - 1)
+    for j, (t0, t1) in enumerate(zip(times[:-1], times[1:])):
+        peak = []
+        for k in (0, 1, 3):
+            R = rows[k]
+            local = _bernstein_to_interval(len(R) - 1, t0 / system.T, t1 / system.T) @ R if len(R) > 1 else R
+            lo, hi = lp.ranges(local)
+            peak.append(float(np.max(np.maximum(np.abs(lo), np.abs(hi)))))
+        qd, qdd, q4 = peak
+        M = p.inertia * q4 + p.gravity_torque * (qdd + qd**2)
+        per[j] = max(at_times[j], at_times[j + 1]) + M * (t1 - t0) ** 2 / 8.0
+    return float(per.max()), per
+
+
+def library_continuous_bounds(library) -> np.ndarray:
+    """continuous_bound of every polytope of a loaded library, from what its certificate proves at its
+    certified times (which must include 0 and T)."""
+    from .certificate import check_certificate
+
+    _, times, table = check_certificate(library.certificate, library.system, library.A, library.b,
+                                        library.row_start, by_time=True)
+    return np.array([continuous_bound(library.system, A, b, times, table[i])[0]
+                     for i, (A, b) in enumerate(library.polytopes())])

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from .errors import InputError
 from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, systems_table
+from .decompose import METHODS as DECOMPOSE_METHODS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -119,6 +120,9 @@ def cmd_decompose(args) -> int:
     if out.exists() and not args.force:
         raise InputError(f"--out {out}: exists (a committed library?); pass --force to replace it")
     lib = decompose(args.system, args.method, args.seed, workers=args.workers, progress=None)
+    from .certify import library_certificate
+
+    lib.certificate = library_certificate(lib, workers=args.workers)
     lib.save(out)
     facts = write_library_facts(lib)
     print(f"system {args.system}: {lib.m} certified polytopes ({args.method}, seed {args.seed}) "
@@ -131,6 +135,22 @@ def _load(args):
 
     path = Path(args.library) if getattr(args, "library", None) else default_library_path(args.system)
     return load_library(path, args.system)
+
+
+def cmd_certify(args) -> int:
+    from .certify import library_certificate
+    from .library import default_library_path, load_library
+
+    path = Path(args.library) if args.library else default_library_path(args.system)
+    lib = load_library(path, args.system, verify=False)
+    lib.certificate = library_certificate(lib, workers=args.workers)
+    lib.save(path)  # save re-checks it; A, b and row_start (the library's sha256) are unchanged
+    bound = lib.proven_bounds
+    times = len(set(lib.certificate.cert_time.tolist()))
+    print(f"{path}: {lib.m} polytopes certified at {times} times "
+          f"({len(lib.certificate.cert_offset)} lines, {len(lib.certificate.cert_y_val)} multipliers); "
+          f"proved max |u| = {bound.max():.9g} <= u_max = {lib.system.u_max}")
+    return 0
 
 
 def cmd_library_stats(args) -> int:
@@ -357,12 +377,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("decompose", "build a system's certified polytope library (and its facts file)", cmd_decompose)
     s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
-    s.add_argument("--method", default="paper", choices=["paper", "certified-band"], help="decomposition")
+    s.add_argument("--method", default="paper", choices=list(DECOMPOSE_METHODS), help="decomposition")
     s.add_argument("--seed", default=0, type=int, help="random seed (the build is deterministic given it)")
     s.add_argument("--out", help="output .npz (default: results/libraries/system-K.npz)")
     s.add_argument("--force", action="store_true", help="replace an existing library file")
     s.add_argument("--workers", type=_positive_int("--workers"), default=None,
                    help="processes (default: all cores)")
+
+    s = command("certify", "derive and store a library's soundness certificate (re-checked on every load)",
+                cmd_certify)
+    s.add_argument("--system", type=int, required=True, help="Table-I system, 1-8")
+    s.add_argument("--library", help="library .npz, rewritten in place (default: results/libraries/system-K.npz)")
+    s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
 
     s = command("library-stats", "statistics of a library: size, rows, coverage of W_d, boundary sets",
                 cmd_library_stats)

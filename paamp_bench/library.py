@@ -8,12 +8,16 @@ File format (docs/formats.md, section Library file format), one `.npz` per libra
 - `meta`: 0-d unicode JSON: format version, system parameters, method and
   settings, seed, package version, build time, `sha256` of A, b, row_start and
   `extras_sha256` of the optional arrays;
+- the certificate (`certificate.py`): `cert_poly`, `cert_time`, `cert_normal`, `cert_offset`
+  (one entry per certificate line), `cert_y_line`, `cert_y_row`, `cert_y_val` (its multipliers),
+  hashed as `certificate_sha256`;
 - optional: `seeds` (m, n), `centres` (m, n), `radii` (m,) Chebyshev balls,
-  `certificates` (m,) the proven bound on max_k |u(t_k)| over each polytope,
-  `band_slopes` (m, d) the chord-band slopes that prove it (`certify`).
+  `certificates` (m,) the bound on max_k |u(t_k)| each polytope claims,
+  `band_slopes` (m, d) the chord-band slopes of a band polytope (`certify`).
 
 Loading checks the hashes, shapes, finiteness and that the file is for the
-system asked; each failure is a LibraryError naming the file.
+system asked, then re-checks the certificate: every polytope is proved inside W_d at its
+certified times, by matrix products, with no LP. Each failure is a LibraryError naming the file.
 
 Beside each library, `<name>.facts.json` holds the facts computed once at decompose
 time (statistics, the X_0/X_f polygons) for the report, tied to the library's sha256.
@@ -33,11 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .certificate import CERT_ARRAYS, Certificate, CertificateError, check_certificate
 from .errors import InputError, LibraryError
 from .fsutil import atomic_write
 from .systems import System, get_system
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 REQUIRED = ("A", "b", "row_start", "meta")
 EXTRAS = ("seeds", "centres", "radii", "certificates", "band_slopes")
 LIBRARY_DIR = Path(__file__).resolve().parent.parent / "results" / "libraries"
@@ -86,6 +91,9 @@ def write_facts(library: "PolytopeLibrary", facts: dict) -> Path:
     return out
 
 
+_CHECKED: dict[str, np.ndarray] = {}  # certificates already checked in this process, by content hash
+
+
 def _sha256(*arrays: np.ndarray) -> str:
     h = hashlib.sha256()
     for a in arrays:
@@ -110,6 +118,8 @@ class PolytopeLibrary:
     certificates: np.ndarray | None = None
     band_slopes: np.ndarray | None = None
     path: Path | None = None
+    certificate: Certificate | None = None
+    proven_bounds: np.ndarray | None = None  # (m,) what the certificate proves; set by check_soundness
 
     @property
     def m(self) -> int:
@@ -150,6 +160,32 @@ class PolytopeLibrary:
         viol = np.add.reduceat(bad.astype(np.int32), self.row_start[:-1], axis=1)
         return viol == 0
 
+    def check_soundness(self) -> np.ndarray:
+        """Re-check the stored certificate (matrix products and 2-D geometry, no LP; `certificate.py`):
+        the proven bound on max |u| over each polytope at its certified times, which must be <= u_max
+        (to 1e-9 Nm) and <= the `certificates` it claims. Raises LibraryError otherwise."""
+        name = str(self.path or "library")
+        if self.certificate is None:
+            raise LibraryError(f"{name}: no soundness certificate (python -m paamp_bench certify writes one)")
+        key = self.sha256 + _sha256(*self.certificate.arrays().values())
+        bound = _CHECKED.get(key)
+        if bound is None:
+            try:
+                bound = check_certificate(self.certificate, self.system, self.A, self.b, self.row_start)
+            except CertificateError as exc:
+                raise LibraryError(f"{name}: certificate refused: {exc}") from None
+            _CHECKED[key] = bound
+        if np.any(bound > self.system.u_max + 1e-9):
+            i = int(np.argmax(bound))
+            raise LibraryError(f"{name}: polytope {i} is not proved inside W_d: its certificate bounds |u| by "
+                               f"{bound[i]:.9g} > u_max = {self.system.u_max}")
+        if self.certificates is not None and np.any(self.certificates < bound - 1e-9):
+            i = int(np.argmax(bound - self.certificates))
+            raise LibraryError(f"{name}: polytope {i} claims |u| <= {self.certificates[i]:.9g}, but its certificate "
+                               f"proves only {bound[i]:.9g}")
+        self.proven_bounds = bound
+        return bound
+
     def _extras(self) -> dict[str, np.ndarray]:
         return {k: getattr(self, k) for k in EXTRAS if getattr(self, k) is not None}
 
@@ -157,6 +193,12 @@ class PolytopeLibrary:
         """Write the .npz atomically (temp file + rename), with hashes in meta."""
         path = Path(path)
         extras = self._extras()
+        if self.certificate is None:
+            raise LibraryError(f"{path}: a library is saved with its certificate (certify.library_certificate)")
+        self.certificates = None  # what a saved library claims is what its certificate proves
+        self.certificates = self.check_soundness()
+        extras = self._extras()
+        cert = self.certificate.arrays()
         meta = dict(self.meta)
         meta.update(
             format_version=FORMAT_VERSION,
@@ -166,17 +208,21 @@ class PolytopeLibrary:
             sha256=self.sha256,
             extras_sha256=_sha256(*[extras[k] for k in sorted(extras)]),
             extras=sorted(extras),
+            certificate_sha256=_sha256(*[cert[k] for k in CERT_ARRAYS]),
         )
         atomic_write(path, lambda f: np.savez_compressed(f, A=self.A, b=self.b, row_start=self.row_start,
                                                          meta=np.array(json.dumps(meta, sort_keys=True)),
-                                                         **extras))
+                                                         **extras, **cert))
         self.meta = meta
         self.path = path
         return path
 
 
-def load_library(path: str | os.PathLike, system: System | int | None = None) -> PolytopeLibrary:
-    """Load and check a library file; `system` (if given) must match the file's."""
+def load_library(path: str | os.PathLike, system: System | int | None = None, verify: bool = True) -> PolytopeLibrary:
+    """Load and check a library file; `system` (if given) must match the file's.
+
+    verify=False skips the certificate (and accepts a format-1 file, which has none): only for
+    `python -m paamp_bench certify`, which derives one."""
     path = Path(path)
     name = str(path)
     if not path.is_file():
@@ -196,7 +242,7 @@ def load_library(path: str | os.PathLike, system: System | int | None = None) ->
     except (json.JSONDecodeError, TypeError, ValueError) as exc:
         raise LibraryError(f"{name}: meta is not valid JSON ({exc})") from None
     A, b, row_start = arrays["A"], arrays["b"], arrays["row_start"]
-    if meta.get("format_version") != FORMAT_VERSION:
+    if meta.get("format_version") != FORMAT_VERSION and (verify or meta.get("format_version") != 1):
         raise LibraryError(f"{name}: format version {meta.get('format_version')!r}, expected {FORMAT_VERSION}")
     if A.dtype != np.float64 or b.dtype != np.float64 or row_start.dtype != np.int64:
         raise LibraryError(f"{name}: arrays have the wrong dtypes (A, b float64; row_start int64)")
@@ -215,6 +261,17 @@ def load_library(path: str | os.PathLike, system: System | int | None = None) ->
     for k, v in extras.items():
         if not np.all(np.isfinite(v)):
             raise LibraryError(f"{name}: array {k} contains NaN or inf")
+    cert = {k: arrays[k] for k in CERT_ARRAYS if k in arrays}
+    if not verify and len(cert) < len(CERT_ARRAYS):
+        cert = None
+    elif len(cert) < len(CERT_ARRAYS):
+        raise LibraryError(f"{name}: no soundness certificate (missing arrays "
+                           f"{[k for k in CERT_ARRAYS if k not in cert]}; python -m paamp_bench certify writes one)")
+    elif _sha256(*[cert[k] for k in CERT_ARRAYS]) != meta.get("certificate_sha256"):
+        raise LibraryError(f"{name}: hash mismatch in the certificate arrays (tampered or damaged)")
+    if cert is not None and (any(cert[k].dtype != np.int64 for k in ("cert_poly", "cert_y_line", "cert_y_row"))
+                             or not all(np.all(np.isfinite(v)) for v in cert.values())):
+        raise LibraryError(f"{name}: certificate arrays have the wrong dtypes or are not finite")
     sysmeta = meta.get("system", {})
     try:
         file_system = get_system(sysmeta.get("id"))
@@ -230,7 +287,11 @@ def load_library(path: str | os.PathLike, system: System | int | None = None) ->
         if want.id != file_system.id:
             raise LibraryError(f"{name}: library is for system {file_system.id}, not system {want.id}")
         file_system = want
-    return PolytopeLibrary(file_system, A, b, row_start, meta, path=path, **extras)
+    library = PolytopeLibrary(file_system, A, b, row_start, meta, path=path,
+                              certificate=Certificate.from_arrays(cert) if cert else None, **extras)
+    if verify:
+        library.check_soundness()
+    return library
 
 
 def reaches(library: PolytopeLibrary, x: np.ndarray, at_end: bool) -> np.ndarray:

@@ -236,7 +236,7 @@ def clean_json(obj):
 # regression check, this module (containers and tables) and atomic writes, and the library builders (a library enters by its content hash). What a cell runs and how it is timed is in harness.py, which is part of the core.
 NOT_CODE = {"report.py", "readme.py", "cli.py", "progress.py", "__main__.py", "leases.py", "runner.py", "regress.py",
             "records.py", "fsutil.py", "decompose.py", "certify.py", "coverage.py", "direct.py",
-            "export.py"}
+            "export.py", "iris.py"}
 
 
 def core_files() -> list[str]:

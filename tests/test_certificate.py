@@ -1,0 +1,216 @@
+"""The stored certificate: its 2-D geometry against independent references, the committed libraries'
+certificates against the exact oracle, and every kind of forgery refused."""
+
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+from paamp_bench.certificate import (Certificate, CertificateError, check_certificate, lines_to_vertices,
+                                     polygon_torque_range, positively_spanning)
+from paamp_bench.certify import derive_certificate, fast_torque_range
+from paamp_bench.errors import LibraryError
+from paamp_bench.library import PolytopeLibrary, library_path, load_library
+from paamp_bench.systems import SYSTEMS, get_system
+
+INERTIA, GRAVITY = 0.1, 0.981
+
+
+def _random_polygon(rng, k=7):
+    ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+    N = np.column_stack([np.cos(ang), np.sin(ang)])
+    c = rng.uniform(0.5, 3.0, k)
+    return N, c
+
+
+def test_lines_to_vertices_match_qhull(rng):
+    for _ in range(30):
+        N, c = _random_polygon(rng)
+        if not positively_spanning(N):
+            continue
+        ours = lines_to_vertices(N, c)
+        ref = HalfspaceIntersection(np.column_stack([N, -c]), np.zeros(2)).intersections
+        hull_ours, hull_ref = ConvexHull(ours), ConvexHull(ref)
+        assert hull_ours.volume == pytest.approx(hull_ref.volume, rel=1e-9)
+        for p in ref:
+            assert np.min(np.linalg.norm(ours - p, axis=1)) < 1e-9
+
+
+def test_positively_spanning_known_cases():
+    assert positively_spanning(np.array([[1, 0], [-1, 1], [-1, -1]], float))
+    assert not positively_spanning(np.array([[1, 0], [0, 1], [-1, 0.01]], float))  # a gap wider than pi
+    assert not positively_spanning(np.array([[1, 0], [-1, 0]], float))  # a strip
+
+
+def test_polygon_torque_range_against_dense_evaluation(rng):
+    """Max and min of 0.1 qdd + 0.981 sin q over polygons, against a dense grid of their boundary
+    (the extremes of a function with no interior critical point along qdd lie on the boundary)."""
+    for _ in range(20):
+        N, c = _random_polygon(rng)
+        if not positively_spanning(N):
+            continue
+        c = c * np.array([1.0 if abs(n[1]) < 0.3 else 10.0 for n in N])  # wide in q, tall in qdd
+        V = lines_to_vertices(N, c)
+        V = V[ConvexHull(V).vertices]
+        edges = [V[i] + np.linspace(0, 1, 20_001)[:, None] * (V[(i + 1) % len(V)] - V[i]) for i in range(len(V))]
+        pts = np.vstack(edges)
+        u = INERTIA * pts[:, 1] + GRAVITY * np.sin(pts[:, 0])
+        hi, q_hi, lo, q_lo = polygon_torque_range(V, INERTIA, GRAVITY)
+        assert u.max() <= hi + 1e-12 and hi <= u.max() + 1e-6
+        assert u.min() >= lo - 1e-12 and lo >= u.min() - 1e-6
+
+
+ROLES = ("default", "certified-band", "iris")
+
+
+@pytest.mark.parametrize("sid", [1, 5, 8])
+@pytest.mark.parametrize("role", ROLES)
+def test_committed_certificates_bound_the_exact_oracle(sid, role, rng):
+    """What a certificate proves is an upper bound of the truth (the exact oracle, an independent LP
+    computation) and at most u_max."""
+    lib = load_library(library_path(sid, role), sid)
+    assert lib.proven_bounds.max() <= lib.system.u_max + 1e-9
+    for i in rng.choice(lib.m, 4, replace=False):
+        exact = fast_torque_range(lib.system, *lib.polytope(int(i)))[0].worst
+        assert exact <= lib.proven_bounds[i] + 1e-7  # the oracle is exact to the LP tolerance
+        assert lib.proven_bounds[i] <= lib.system.u_max + 1e-9
+
+
+@pytest.fixture(scope="module")
+def small():
+    """The first three polytopes of system 3's default library with their certificate."""
+    lib = load_library(library_path(3), 3)
+    k = 3
+    sub = PolytopeLibrary(lib.system, lib.A[:lib.row_start[k]], lib.b[:lib.row_start[k]], lib.row_start[:k + 1],
+                          {})
+    lines = [derive_certificate(lib.system, *sub.polytope(i)) for i in range(k)]
+    return sub, lines
+
+
+def _cert(sub, lines):
+    poly, t, N, c, yl, yr, yv = [], [], [], [], [], [], []
+    for i, per in enumerate(lines):
+        for time, nu, off, y in per:
+            nz = np.flatnonzero(y)
+            yl += [len(c)] * len(nz)
+            yr += list(sub.row_start[i] + nz)
+            yv += list(y[nz])
+            poly.append(i), t.append(time), N.append(nu), c.append(off)
+    return Certificate(np.array(poly, dtype=np.int64), np.array(t), np.array(N), np.array(c),
+                       np.array(yl, dtype=np.int64), np.array(yr, dtype=np.int64), np.array(yv))
+
+
+def test_certificate_checks_without_lps_and_matches_the_oracle(small):
+    sub, lines = small
+    cert = _cert(sub, lines)
+    bound = check_certificate(cert, sub.system, sub.A, sub.b, sub.row_start)
+    exact = np.array([fast_torque_range(sub.system, *sub.polytope(i))[0].worst for i in range(sub.m)])
+    assert np.all(exact <= bound + 1e-7)  # the oracle is exact to the LP tolerance
+    assert np.all(bound - exact <= 0.75 * (sub.system.u_max - exact) + 1e-9)  # pruning keeps 3/4 of the slack
+
+
+@pytest.mark.parametrize("forgery", ["negative", "other_polytope", "tight_offset", "drop_time_lines",
+                                     "scaled_multiplier", "unknown_row"])
+def test_forged_certificates_refused(small, forgery):
+    sub, lines = small
+    cert = _cert(sub, lines)
+    a = {k: v.copy() for k, v in cert.arrays().items()}
+    if forgery == "negative":
+        a["cert_y_val"][0] = -a["cert_y_val"][0]
+    elif forgery == "other_polytope":  # a multiplier on a row of polytope 1 for a line of polytope 0
+        k = int(np.flatnonzero(a["cert_poly"][a["cert_y_line"]] == 0)[0])
+        a["cert_y_row"][k] = sub.row_start[1]
+    elif forgery == "tight_offset":
+        a["cert_offset"][5] -= 1e-3
+    elif forgery == "drop_time_lines":  # keep a single line at one (polytope, time): an unbounded polygon
+        first = (a["cert_poly"] == 0) & (a["cert_time"] == a["cert_time"][0])
+        keep_line = np.flatnonzero(first)[0]
+        drop = first & (np.arange(len(first)) != keep_line)
+        remap = np.cumsum(~drop) - 1
+        kept = ~drop[a["cert_y_line"]]
+        for k in ("cert_poly", "cert_time", "cert_offset", "cert_normal"):
+            a[k] = a[k][~drop]
+        a["cert_y_line"], a["cert_y_row"], a["cert_y_val"] = (remap[a["cert_y_line"][kept]], a["cert_y_row"][kept],
+                                                             a["cert_y_val"][kept])
+    elif forgery == "scaled_multiplier":  # A^T y no longer equals the line's normal: the residual grows
+        a["cert_y_val"][np.argmax(a["cert_y_val"])] *= 1.5
+    elif forgery == "unknown_row":
+        a["cert_y_row"][0] = len(sub.b)
+    forged = Certificate.from_arrays(a)
+    with pytest.raises(CertificateError):
+        check_certificate(forged, sub.system, sub.A, sub.b, sub.row_start)
+
+
+def test_a_polytope_outside_w_d_cannot_be_certified(small):
+    """Relax a certified polytope; its own honest certificate then proves max |u| > u_max, and the
+    library is refused."""
+    sub, _ = small
+    A, b = sub.polytope(0)
+    loose = PolytopeLibrary(sub.system, A, b + 0.3, np.array([0, len(b)]), {})
+    loose.certificate = _cert(loose, [derive_certificate(sub.system, A, b + 0.3)])
+    assert fast_torque_range(sub.system, A, b + 0.3)[0].worst > sub.system.u_max  # the truth, by the oracle
+    with pytest.raises(LibraryError, match="not proved inside W_d"):
+        loose.check_soundness()
+
+
+def test_tampered_certificate_file_refused(tmp_path):
+    src = library_path(8)
+    with np.load(src, allow_pickle=False) as d:
+        arrays = {k: d[k] for k in d.files}
+    arrays["cert_offset"] = arrays["cert_offset"] - 1e-6
+    out = tmp_path / "lib8.npz"
+    np.savez_compressed(out, **arrays)
+    with pytest.raises(LibraryError, match="lib8.npz.*certificate"):
+        load_library(out)
+    meta_free = {k: v for k, v in arrays.items() if not k.startswith("cert_")}
+    np.savez_compressed(out, **meta_free)
+    with pytest.raises(LibraryError, match="no soundness certificate"):
+        load_library(out)
+    assert load_library(out, verify=False).certificate is None  # what `certify` starts from
+
+
+def test_iris_region_is_certified_and_holds_its_ellipsoid():
+    """One IRIS region: inside W_d at the samples by the exact oracle, its construction bound above the
+    oracle's, and the MVIE ellipsoid inside it (|B a_i| + a_i . d <= b_i)."""
+    from paamp_bench.decompose import DecomposeSettings, seed_omegas
+    from paamp_bench.iris import IrisSettings, iris_region, mvie
+
+    s = get_system(8)
+    seeds, _ = seed_omegas(s, DecomposeSettings())
+    r = iris_region(s, seeds[len(seeds) // 2], IrisSettings(iterations=3))
+    exact = fast_torque_range(s, r["A"], r["b"])[0].worst
+    assert exact <= r["polygon_worst"] + 1e-9 <= s.u_max + 1e-9
+    d, B = r["centre"], r["B"]  # the ellipsoid the region's lines were drawn around
+    assert np.all(np.linalg.norm(r["A"] @ B, axis=1) + r["A"] @ d <= r["b"] + 1e-9)
+    d, B = mvie(r["A"], r["b"])  # and the region's own MVIE, no smaller, inside it
+    assert np.all(np.linalg.norm(r["A"] @ B, axis=1) + r["A"] @ d <= r["b"] + 1e-9)
+    assert np.linalg.slogdet(B)[1] >= np.linalg.slogdet(r["B"])[1] - 1e-3
+
+
+def test_mvie_of_a_box_is_its_inscribed_axis_ellipsoid():
+    from paamp_bench.iris import mvie
+
+    half = np.array([1.0, 2.0, 0.5])
+    A = np.vstack([np.eye(3), -np.eye(3)])
+    b = np.concatenate([half, half]) + np.concatenate([[0.3, 0, 0], [-0.3, 0, 0]])  # centre (0.3, 0, 0)
+    d, B = mvie(A, b)
+    assert d == pytest.approx([0.3, 0, 0], abs=1e-5)
+    assert np.sort(np.linalg.eigvalsh(B)) == pytest.approx(np.sort(half), rel=1e-5)
+
+
+@pytest.mark.parametrize("sid", sorted(SYSTEMS))
+def test_iris_library_is_the_committed_one_and_sound(sid):
+    lib = load_library(library_path(sid, "iris"), sid)
+    assert lib.meta["method"] == "iris" and lib.m >= 10
+    assert lib.proven_bounds.max() <= lib.system.u_max
+
+
+def test_iris_build_is_deterministic():
+    """Two small coverage-driven builds from the same seed give the same polytopes."""
+    from paamp_bench.iris import IrisSettings, SeedingSettings, iris_library
+
+    s = get_system(7)
+    seeding = SeedingSettings(pool_all=2000, pool_near=500, max_polytopes=2)
+    runs = [iris_library(s, 3, IrisSettings(iterations=3), seeding, workers=1, progress=False)[0] for _ in range(2)]
+    assert len(runs[0]) == len(runs[1]) >= 1
+    for a, b in zip(*runs):
+        assert np.array_equal(a["A"], b["A"]) and np.array_equal(a["b"], b["b"])
