@@ -48,7 +48,7 @@ from .library import PolytopeLibrary
 from .lp import PolytopeLP, chebyshev_ball, remove_redundant
 from .systems import System, get_system
 
-METHODS = ("paper", "certified-band")
+METHODS = ("paper", "certified-band", "iris")
 
 
 @dataclass(frozen=True)
@@ -228,6 +228,8 @@ def decompose(system: System | int, method: str = "paper", seed: int = 0,
         raise InputError(f"unknown decomposition method {method!r}: choose from {', '.join(METHODS)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    if method == "iris":
+        return _decompose_iris(system, int(seed), workers or min(2, os.cpu_count() or 1), progress)
     settings = settings or DecomposeSettings()
     t0 = time.perf_counter()
     seeds, states = seed_omegas(system, settings)
@@ -268,6 +270,47 @@ def decompose(system: System | int, method: str = "paper", seed: int = 0,
     )
 
 
+def _decompose_iris(system: System, seed: int, workers: int, progress: bool | None) -> PolytopeLibrary:
+    """Method `iris` (`paamp_bench.iris`): ellipsoid IRIS with exact separation, coverage-driven seeds."""
+    from .iris import IrisSettings, SeedingSettings, iris_library
+
+    try:
+        import clarabel  # noqa: F401
+        import cvxpy  # noqa: F401
+    except ImportError:
+        raise InputError("method iris needs cvxpy and Clarabel for its ellipsoids: "
+                         "pip install 'paamp-bench[build]'") from None
+    settings, seeding = IrisSettings(), SeedingSettings()
+    t0 = time.perf_counter()
+    regions, facts = iris_library(system, seed, settings, seeding, workers, progress)
+    if not regions:
+        raise RuntimeError(f"iris decomposition of system {system.id} produced no polytope")
+    balls = [chebyshev_ball(r["A"], r["b"]) for r in regions]
+    A = np.vstack([r["A"] for r in regions])
+    b = np.concatenate([r["b"] for r in regions])
+    row_start = np.concatenate([[0], np.cumsum([len(r["b"]) for r in regions])]).astype(np.int64)
+    meta = {"method": "iris", "seed": seed, "settings": {**settings.__dict__, **seeding.__dict__},
+            "mvie_solver": "Clarabel (through cvxpy): log-det cone program", **facts,
+            "build_seconds": round(time.perf_counter() - t0, 3), "workers": workers}
+    return PolytopeLibrary(
+        system, A, b, row_start, meta,
+        seeds=np.array([r["seed"] for r in regions]),
+        centres=np.array([c for c, _ in balls]), radii=np.array([r for _, r in balls]),
+        certificates=np.array([r["polygon_worst"] for r in regions]))
+
+
+def _continuous_facts(library: PolytopeLibrary) -> dict:
+    """What the stored certificate proves for every t in [0, T] (`certify.continuous_bound`)."""
+    from .certify import library_continuous_bounds
+
+    if library.certificate is None:
+        return {}
+    bounds = library_continuous_bounds(library)
+    u = library.system.u_max
+    return {"proved_max_ratio": float(bounds.max() / u), "proved_median_ratio": float(np.median(bounds) / u),
+            "polytopes_proved_sound": int((bounds <= u).sum()), "m": int(library.m)}
+
+
 def write_library_facts(library: PolytopeLibrary, samples: int = 100_000, audit: bool = True) -> Path:
     """Store, beside the library file, the facts the report shows: its statistics (coverage of W_d
     from `samples` uniform box points, rows, boundary sets), the X_0/X_f polygons of every polytope and
@@ -293,4 +336,6 @@ def write_library_facts(library: PolytopeLibrary, samples: int = 100_000, audit:
         facts["torque_audit"] = torque_audit(library)
     elif old and "torque_audit" in old:
         facts["torque_audit"] = old["torque_audit"]  # the same library: its audit still holds
+    keep = not audit and old and "continuous_bound" in old
+    facts["continuous_bound"] = old["continuous_bound"] if keep else _continuous_facts(library)
     return write_facts(library, facts)

@@ -131,6 +131,9 @@ def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.
                                 round(audit["exact_dense_worst_ratio"], 4),
                             "polytopes over u_max between samples":
                                 f"{audit['polytopes_over_limit_dense']} of {audit['m']}"})
+            cont = (f or {}).get("continuous_bound")
+            if cont:
+                row[f"proved max {bar}u{bar}/u_max for all t"] = round(cont["proved_max_ratio"], 4)
             rows.append(row)
     return pd.DataFrame(rows)
 
@@ -225,12 +228,25 @@ def table_horizons(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def table_decompositions(cells: pd.DataFrame) -> pd.DataFrame:
-    """The same queries on each library role: sts (l_max 9) and bnb's proved minimal horizon."""
+    """Per system and library role: the library's stored facts (size, rows, coverage, proved and exact
+    torque bounds, build time) beside what it gives on the same query: sts (l_max 9) and bnb's proved
+    minimal horizon, and the direct-search horizon found without any library."""
     rows = []
     sel = cells[((cells.method == "sts") & (cells.variant_label == "default"))
                 | ((cells.method == "bnb") & (cells.variant_label == "default"))]
+    facts = {role: library_facts(role) for role in sorted(set(sel.library_role))}
     for (sid, role), grp in sel.groupby(["system", "library_role"]):
-        row = {"W #": int(sid), "library": role,
+        f = facts[role].get(int(sid)) or {}
+        st, cov, audit = f.get("stats", {}), f.get("coverage", {}), f.get("torque_audit", {})
+        u = SYSTEMS[int(sid)].u_max
+        row = {"W #": int(sid), "library": role, "m": st.get("m", "facts missing"),
+               "rows (median)": st.get("rows_median", ""),
+               "coverage": _fmt(cov.get("coverage_of_W_d")), "near x0": _fmt(cov.get("coverage_near_x0")),
+               "near xf": _fmt(cov.get("coverage_near_xf")),
+               "proved max |u|/u_max at samples": _fmt(st["max_certificate"] / u, 5) if "max_certificate" in st else "",
+               "exact max |u|/u_max, dense": _fmt(audit.get("exact_dense_worst_ratio"), 4),
+               "proved max |u|/u_max, all t": _fmt(f.get("continuous_bound", {}).get("proved_max_ratio"), 4),
+               "build (s)": _fmt(st.get("build_seconds"), 0),
                "direct-search l": ((read_direct(int(sid)) or {}).get("scale_1") or {}).get("l", "")}
         for _, r in grp.iterrows():
             tag = r.method
@@ -238,7 +254,7 @@ def table_decompositions(cells: pd.DataFrame) -> pd.DataFrame:
             if tag == "sts":
                 row["sts k"] = _fmt(r.k, 0)
         rows.append(row)
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows).rename(columns=lambda c: c.replace("|", "\\|"))
 
 
 def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
@@ -337,7 +353,12 @@ SECTIONS = (
      "relax off)."),
     ("decompositions", "The libraries on the same queries",
      "`default`: the IRIS-NP sphere variant (paper Sec. V-B), certified by band cuts; `certified-band`: built "
-     "certified from the linear torque bounds around each seed."),
+     "certified from the linear torque bounds around each seed; `iris`: IRIS with maximum-volume inscribed "
+     "ellipsoids and exact separation in each sample's (q, qdd) plane, seeded where W_d is not yet covered "
+     "(`paamp_bench/iris.py`). Coverage is of the held-out reference sample; `proved` is the stored "
+     "certificate at the samples, `all t` what it proves for every t in [0, T] (docs/formats.md, "
+     "\"Between the certified times\"), `exact ... dense` the oracle's true max at 51 times per segment; "
+     "the direct-search l is found on W_d without any library."),
 )
 
 

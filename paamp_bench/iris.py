@@ -1,0 +1,378 @@
+"""IRIS with ellipsoids and exact separation, for W_d (docs/formats.md, "The `iris` decomposition").
+
+W_d is an intersection of cylinders: the torque at time t_k depends on omega only through the two
+numbers (q_k, qdd_k) = S_k omega, S_k = [h_k; g_k], and is feasible where
+
+    -u_max <= m l^2 qdd + m g l sin(q) <= u_max,
+
+a curved band B_k in the (q, qdd) plane. The obstacle of sample k is the cylinder over the band's
+complement, so the IRIS step of Deits and Tedrake (the closest obstacle point in the metric of the
+ellipsoid E = {d + B v : |v| <= 1}, and the hyperplane tangent to E's level set there) happens in
+the plane: the metric of the cylinder over a planar set is that of the projected ellipse
+S_k E, with centre S_k d and shape S_k B B^T S_k^T. In the plane the obstacle's closest remaining
+point lies on one of the band's two boundary curves (the segment from the centre to any obstacle
+point crosses a curve first), so the separation is a greedy pass over the curves sampled finely in
+q: take the closest curve point not yet excluded, add the tangent line there, repeat. The curves
+are drawn at u_max - margin, which absorbs what the sampling in q can miss.
+
+Each line a q + b qdd <= c is the row (a h_k + b g_k) . omega <= c of the polytope. The polygon
+Q_k = {lines of sample k} n S_k(box) then contains the polytope's shadow, and Q_k inside B_k is
+checked exactly (`certificate.polygon_torque_range`: the upper and lower chains of Q_k against the sine in
+closed form), so every polytope is certified at the samples by construction, and the stored
+certificate (`certificate.py`, derived from the polytope itself) proves it again on load.
+
+The ellipsoid is then re-grown as the maximum-volume ellipsoid inscribed in the polytope
+(`mvie`, a log-det cone program solved by Clarabel through cvxpy: an interior-point method for
+the exponential and PSD cones, exact to its tolerance in seconds for 5-6 dimensions and 30-60
+rows), and the two steps alternate until the volume grows by less than `tol` (IRIS's loop).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from .certificate import lines_to_vertices, polygon_torque_range
+from .systems import System, get_system
+
+
+@dataclass(frozen=True)
+class IrisSettings:
+    """Knobs of one IRIS region; stored in the library's meta."""
+
+    margin: float = 1e-3  # the curves are drawn at u_max (1 - margin)
+    rotate: bool = False  # cut along the tangent from the curve point to the ellipse that excludes most
+    q_step: float = 2e-3  # spacing of the curve samples in q (rad)
+    r0: float = 1e-3  # radius of the starting ball at the seed
+    iterations: int = 12
+    tol: float = 0.02  # stop when the ellipsoid's volume grows by less than this fraction
+    pull: float = 1.0  # compact polytope: lines on the level set 1 + pull (rho - 1); 1 is IRIS itself
+    max_rows: int | None = None  # row budget of a region (None: none)
+
+
+def box_rows(system: System) -> tuple[np.ndarray, np.ndarray]:
+    n = system.n
+    return np.vstack([np.eye(n), -np.eye(n)]), np.concatenate([system.box_upper, -system.box_lower])
+
+
+def _vertices(lines: np.ndarray) -> np.ndarray:
+    """Vertices of the bounded polygon {p : lines[:, :2] p <= lines[:, 2]}."""
+    return lines_to_vertices(lines[:, :2], lines[:, 2])
+
+
+@lru_cache(maxsize=64)
+def _box_shadow(system_id: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lines, vertices) of the box's shadow S_k(box): a zonotope, one edge pair per box coordinate."""
+    system = get_system(system_id)
+    seg = system.segment
+    S = np.vstack([seg.sample_q_rows[k], seg.sample_qdd_rows[k]])  # (2, n)
+    lo, hi = system.box_lower, system.box_upper
+    lines = []
+    for gen in S.T:
+        if np.linalg.norm(gen) < 1e-12:
+            continue
+        for nu in (np.array([gen[1], -gen[0]]), np.array([-gen[1], gen[0]])):
+            nu = nu / np.linalg.norm(nu)
+            w = nu @ S
+            lines.append([*nu, float(np.sum(np.maximum(w * lo, w * hi)))])
+    lines = np.array(lines)
+    return lines, _vertices(lines)
+
+
+@lru_cache(maxsize=64)
+def _curves(system_id: int, k: int, margin: float, q_step: float) -> np.ndarray:
+    """Points of the two boundary curves qdd = (+-u - m g l sin q) / (m l^2), u = u_max (1 - margin),
+    sampled every q_step over the box shadow's q range and kept where they lie in the shadow."""
+    system = get_system(system_id)
+    p = system.pendulum
+    lines, verts = _box_shadow(system_id, k)
+    q = np.arange(verts[:, 0].min(), verts[:, 0].max() + q_step, q_step)
+    u = system.u_max * (1.0 - margin)
+    pts = np.vstack([np.column_stack([q, (s * u - p.gravity_torque * np.sin(q)) / p.inertia]) for s in (1, -1)])
+    inside = np.all(pts @ lines[:, :2].T <= lines[:, 2], axis=1)
+    return pts[inside]
+
+
+def separating_lines(system: System, centre: np.ndarray, B: np.ndarray, settings: IrisSettings,
+                     lam: float = 1.0) -> list[np.ndarray]:
+    """Per sample k, the lines (a, b, c) of IRIS's greedy separation of the ellipse S_k E from the
+    band's complement (the module docstring), gaps closed by the exact oracle (`close_gaps`); an
+    entry is None where they could not be. Rows of the polytope: (a h_k + b g_k) . omega <= c."""
+    seg = system.segment
+    out = []
+    for k in range(system.d):
+        S = np.vstack([seg.sample_q_rows[k], seg.sample_qdd_rows[k]])
+        c2 = S @ centre
+        L = S @ B
+        M = L @ L.T
+        Minv = np.linalg.inv(M + 1e-14 * np.trace(M) * np.eye(2))
+        pts = _curves(system.id, k, settings.margin, settings.q_step)
+        diff = pts - c2
+        dist = np.einsum("ij,jk,ik->i", diff, Minv, diff)
+        order = np.argsort(dist)
+        alive = np.ones(len(pts), dtype=bool)
+        lines = []
+        Lc = np.linalg.cholesky(M + 1e-14 * np.trace(M) * np.eye(2))
+        Linv = np.linalg.inv(Lc)
+        for j in order:
+            if not alive[j]:
+                continue
+            nu, off = _best_cut(pts, alive, pts[j], c2, Minv, Linv, settings.rotate)
+            if lam < 1.0:  # pull the line toward the ellipse: level set 1 + lam (rho - 1) instead of rho
+                rho = float(np.sqrt(diff[j] @ Minv @ diff[j]))
+                reach = float(np.linalg.norm(Lc.T @ nu))
+                off = float(nu @ c2) + (1.0 + lam * (rho - 1.0)) * reach
+            lines.append([nu[0], nu[1], off])
+            alive &= pts @ nu < off
+            if not alive.any():
+                break
+        out.append(close_gaps(system, k, np.array(lines).reshape(-1, 3), c2, Minv, settings))
+    return out
+
+
+def _best_cut(pts, alive, p, c2, Minv, Linv, rotate: bool):
+    """The line through p that separates it from the ellipse: the tangent to the ellipse's level set
+    at p (IRIS), or, if `rotate`, whichever of that and the two tangents from p to the ellipse itself
+    excludes the most curve points still alive (the ellipse stays inside every choice)."""
+    nu = Minv @ (p - c2)
+    cands = [nu / np.linalg.norm(nu)]
+    if rotate:
+        pp = Linv @ (p - c2)
+        rho2 = float(pp @ pp)
+        if rho2 > 1.0 + 1e-9:
+            perp = np.array([-pp[1], pp[0]])
+            for sgn in (1.0, -1.0):
+                t = pp / rho2 + sgn * np.sqrt(rho2 - 1.0) / rho2 * perp
+                v = Linv.T @ t
+                cands.append(v / np.linalg.norm(v))
+    best, best_count = None, -1
+    for v in cands:
+        off = float(v @ p)
+        count = int(np.count_nonzero(alive & (pts @ v >= off)))
+        if count > best_count:
+            best, best_count = (v, off), count
+    return best
+
+
+def lines_to_rows(system: System, lines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The polytope rows (a h_k + b g_k) . omega <= c of every sample's lines, each row normalised."""
+    seg = system.segment
+    A, b = [], []
+    for k, ln in enumerate(lines):
+        if len(ln) == 0:
+            continue
+        rows = ln[:, :1] * seg.sample_q_rows[k] + ln[:, 1:2] * seg.sample_qdd_rows[k]
+        norm = np.linalg.norm(rows, axis=1)
+        A.append(rows / norm[:, None])
+        b.append(ln[:, 2] / norm)
+    return np.vstack(A), np.concatenate(b)
+
+
+def sample_polygon_range(system: System, k: int, lines: np.ndarray) -> tuple[float, float, float, float]:
+    """(max u, argmax q, min u, argmin q) over Q_k = lines n S_k(box), exactly."""
+    box_lines, _ = _box_shadow(system.id, k)
+    p = system.pendulum
+    return polygon_torque_range(_vertices(np.vstack([lines, box_lines])), p.inertia, p.gravity_torque)
+
+
+def close_gaps(system: System, k: int, lines: np.ndarray, c2: np.ndarray, Minv: np.ndarray,
+               settings: IrisSettings, cap: int = 20) -> np.ndarray | None:
+    """The exact oracle on Q_k: while it finds a torque violation at q = theta (between the curve
+    samples), add the line tangent to the ellipse's level set through the boundary curve point at
+    theta, drawn at u_max (1 - margin). None if `cap` cuts do not close every gap."""
+    p = system.pendulum
+    u_cut = system.u_max * (1.0 - settings.margin)
+    for _ in range(cap):
+        hi, q_hi, lo, q_lo = sample_polygon_range(system, k, lines)
+        if hi <= system.u_max and lo >= -system.u_max:
+            return lines
+        sign, theta = (1.0, q_hi) if hi - system.u_max >= -system.u_max - lo else (-1.0, q_lo)
+        pt = np.array([theta, (sign * u_cut - p.gravity_torque * np.sin(theta)) / p.inertia])
+        nu = Minv @ (pt - c2)
+        nu /= np.linalg.norm(nu)
+        lines = np.vstack([lines, [nu[0], nu[1], float(nu @ pt)]])
+    return None
+
+
+def mvie(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Maximum-volume inscribed ellipsoid {d + B v : |v| <= 1} of {A x <= b}:
+    max log det B s.t. |B a_i| + a_i . d <= b_i (B symmetric PSD), a log-det cone program.
+
+    Solved by Clarabel through cvxpy (an interior-point method for the PSD and exponential cones;
+    SCS, a first-order method, if Clarabel fails), after moving the Chebyshev centre to the origin
+    and scaling its ball to radius 1, without which Clarabel fails on some thin polytopes here.
+    Returns (d, B) or None if both fail."""
+    import cvxpy as cp
+
+    from .lp import chebyshev_ball
+
+    n = A.shape[1]
+    norms = np.linalg.norm(A, axis=1)
+    A, b = A / norms[:, None], b / norms
+    c, r = chebyshev_ball(A, b)
+    if c is None or not np.isfinite(r) or r <= 0:
+        return None
+    B = cp.Variable((n, n), PSD=True)
+    d = cp.Variable(n)
+    prob = cp.Problem(cp.Maximize(cp.log_det(B)), [cp.norm(A @ B, 2, axis=1) + A @ d <= (b - A @ c) / r])
+    for solver in (cp.CLARABEL, cp.SCS):
+        try:
+            prob.solve(solver=solver)
+        except cp.error.SolverError:
+            continue
+        if prob.status in ("optimal", "optimal_inaccurate") and B.value is not None:
+            break
+    else:
+        return None
+    w, V = np.linalg.eigh(0.5 * (B.value + B.value.T))
+    Bv = (V * np.clip(w, 1e-9, None)) @ V.T
+    # shrink a hair so that the (inaccurate) solution is strictly inside: |B a_i| + a_i . d <= b_i
+    slack = (b - A @ c) / r - (np.linalg.norm(A @ Bv, axis=1) + A @ d.value)
+    scale = 1.0 if slack.min() >= 0 else max(0.0, 1.0 + slack.min() / np.linalg.norm(A @ Bv, axis=1).max())
+    return c + r * d.value, r * scale * Bv
+
+
+def compact_polytope(system: System, centre: np.ndarray, B: np.ndarray, settings: IrisSettings):
+    """The polytope of the ellipsoid's separating lines pulled toward it (`settings.pull`), box rows
+    added and redundant rows removed, or None where the oracle could not close a gap."""
+    from .lp import remove_redundant
+
+    lines = separating_lines(system, centre, B, settings, settings.pull)
+    if any(ln is None for ln in lines):
+        return None
+    A, b = lines_to_rows(system, lines)
+    base_A, base_b = box_rows(system)
+    A, b = remove_redundant(np.vstack([base_A, A]), np.concatenate([base_b, b]))
+    worst = max(max(r[0], -r[2]) for r in (sample_polygon_range(system, k, ln) for k, ln in enumerate(lines)))
+    return {"A": A, "b": b, "lines": lines, "polygon_worst": worst}
+
+
+def iris_region(system: System, seed: np.ndarray, settings: IrisSettings | None = None) -> dict | None:
+    """One IRIS region from a seed in W_d under a row budget.
+
+    IRIS proper alternates the separation (lines through the closest curve points) and the MVIE
+    until the volume grows by less than `tol`. After each MVIE the compact polytope of that ellipsoid
+    is formed (`compact_polytope`); the last one within `max_rows` rows is returned, so the
+    ellipsoid grows as far as the row budget allows. None if not even the first one fits."""
+    settings = settings or IrisSettings()
+    base_A, base_b = box_rows(system)
+    centre, B = np.asarray(seed, float), settings.r0 * np.eye(system.n)
+    best, logdet = None, -np.inf
+    for it in range(settings.iterations):
+        lines = separating_lines(system, centre, B, settings)
+        if any(ln is None for ln in lines):
+            break
+        A, b = lines_to_rows(system, lines)
+        e = mvie(np.vstack([base_A, A]), np.concatenate([base_b, b]))
+        if e is None:
+            break
+        centre, B = e
+        new_logdet = float(np.linalg.slogdet(B)[1])
+        poly = compact_polytope(system, centre, B, settings)
+        if poly is not None and (settings.max_rows is None or len(poly["b"]) <= settings.max_rows):
+            best = dict(poly, centre=centre, B=B, iterations=it + 1)
+        elif best is not None:
+            break  # the budget is spent: larger ellipsoids only need more rows
+        if new_logdet - logdet < np.log1p(settings.tol):
+            break
+        logdet = new_logdet
+    return best
+
+
+# ---- coverage-driven seeding: the library ----------------------------------------------------------
+@dataclass(frozen=True)
+class SeedingSettings:
+    """Where the seeds come from and when to stop; stored in the library's meta."""
+
+    pool_all: int = 20_000  # seed sample of W_d (not the held-out reference sample)
+    pool_near: int = 5_000  # seed samples near x0 and near xf
+    seed_torque_fraction: float = 0.95  # a seed keeps this much torque margin
+    max_polytopes: int = 60
+    target_all: float = 0.95
+    target_near: float = 0.98
+    batch: int = 2  # seeds grown in parallel per round
+
+
+def _region_job(args):
+    system_id, seed, settings = args
+    import warnings
+
+    warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+    return iris_region(get_system(system_id), seed, settings)
+
+
+def seed_pools(system: System, seed: int, seeding: SeedingSettings) -> dict[str, np.ndarray]:
+    """The seed samples of W_d (all, near x0, near xf), drawn with the build seed, so disjoint from the
+    held-out reference sample (`coverage.REFERENCE_SEED`); only points with a torque margin are kept."""
+    from .coverage import reference_sample
+
+    pools = {}
+    for region, count in (("all", seeding.pool_all), ("x0", seeding.pool_near), ("xf", seeding.pool_near)):
+        pts, _ = reference_sample(system, count, region, seed=seed)
+        pools[region] = pts[system.segment.max_abs_torque(pts) <= seeding.seed_torque_fraction * system.u_max]
+    return pools
+
+
+def iris_library(system: System, seed: int = 0, settings: IrisSettings | None = None,
+                 seeding: SeedingSettings | None = None, workers: int = 1,
+                 progress: bool | None = None) -> tuple[list[dict], dict]:
+    """Coverage-driven IRIS: grow regions from seed points no region covers yet, near x0 and xf first
+    (the pool furthest below its target, near pools weighted), until every pool meets its target or
+    the polytope budget is spent; then drop regions that cover no seed point alone.
+
+    Returns the regions (dicts of `iris_region`, with the seed) and build facts."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .progress import progress_bar
+
+    settings = settings or IrisSettings()
+    seeding = seeding or SeedingSettings()
+    pools = seed_pools(system, seed, seeding)
+    covered = {k: np.zeros(len(v), dtype=bool) for k, v in pools.items()}
+    tried = {k: np.zeros(len(v), dtype=bool) for k, v in pools.items()}
+    rng = np.random.default_rng([seed, system.id, 7])
+    regions: list[dict] = []
+    failed = 0
+    targets = {"all": seeding.target_all, "x0": seeding.target_near, "xf": seeding.target_near}
+    bar = progress_bar(None, total=seeding.max_polytopes, desc=f"iris system {system.id}", enable=progress)
+    pool_exec = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+    try:
+        while len(regions) < seeding.max_polytopes:
+            short = {k: targets[k] - covered[k].mean() for k in pools}
+            region = max(short, key=short.get)
+            if short[region] <= 0:
+                break
+            open_ = np.flatnonzero(~covered[region] & ~tried[region])
+            if len(open_) == 0:
+                break
+            picks = rng.choice(open_, size=min(seeding.batch, len(open_), seeding.max_polytopes - len(regions)),
+                               replace=False)
+            tried[region][picks] = True
+            jobs = [(system.id, pools[region][j], settings) for j in picks]
+            results = list(pool_exec.map(_region_job, jobs)) if pool_exec else [_region_job(j) for j in jobs]
+            for j, res in zip(picks, results):
+                if res is None:
+                    failed += 1
+                    continue
+                res["seed"] = pools[region][j]
+                regions.append(res)
+                bar.update(1)
+                for k, pts in pools.items():
+                    covered[k] |= np.all(pts @ res["A"].T <= res["b"] + 1e-9, axis=1)
+    finally:
+        bar.close()
+        if pool_exec:
+            pool_exec.shutdown()
+    # drop regions that cover no seed point alone, smallest first
+    member = np.array([np.concatenate([np.all(p @ r["A"].T <= r["b"] + 1e-9, axis=1) for p in pools.values()])
+                       for r in regions])
+    keep = np.ones(len(regions), dtype=bool)
+    for i in np.argsort(member.sum(axis=1)):
+        others = member[keep & (np.arange(len(regions)) != i)]
+        if not np.any(member[i] & ~others.any(axis=0)):
+            keep[i] = False
+    facts = {"seed_pool_coverage": {k: round(float(v.mean()), 4) for k, v in covered.items()},
+             "regions_grown": len(regions), "regions_dropped": int((~keep).sum()), "seeds_failed": failed}
+    return [r for r, k in zip(regions, keep) if k], facts
