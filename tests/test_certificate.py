@@ -214,3 +214,51 @@ def test_iris_build_is_deterministic():
     assert len(runs[0]) == len(runs[1]) >= 1
     for a, b in zip(*runs):
         assert np.array_equal(a["A"], b["A"]) and np.array_equal(a["b"], b["b"])
+
+
+# ---- continuous time --------------------------------------------------------------------------------
+def test_derivative_coefficients_against_finite_differences(rng):
+    """The Bernstein coefficients of q', q'', q'''' (convex-hull bounds) evaluate to the derivatives of
+    q(t), checked by central finite differences of the model's own q rows."""
+    from paamp_bench.certify import _bernstein_to_interval, _derivative_coefficients
+    from paamp_bench.model import bernstein
+
+    for sid in (1, 8):
+        s = get_system(sid)
+        seg = s.segment
+        omega = rng.uniform(s.box_lower, s.box_upper)
+        rows = _derivative_coefficients(s)
+        t = np.linspace(0.1, 0.9, 5) * s.T
+        h = 1e-3 * s.T
+        q = lambda tt: seg.q_rows(np.atleast_1d(tt)) @ omega  # noqa: E731
+        fd = {0: (q(t + h) - q(t - h)) / (2 * h),
+              1: (q(t + h) - 2 * q(t) + q(t - h)) / h**2,
+              3: (q(t + 2 * h) - 4 * q(t + h) + 6 * q(t) - 4 * q(t - h) + q(t - 2 * h)) / h**4}
+        for k, expect in fd.items():
+            R = rows[k]
+            value = bernstein(len(R) - 1, t / s.T) @ (R @ omega)
+            assert value == pytest.approx(expect, rel=1e-3, abs=1e-3 * (1 + np.abs(expect).max()))
+        # restriction to an interval keeps the polynomial: same values at the interval's points
+        a, b = 0.3, 0.55
+        local = _bernstein_to_interval(len(rows[1]) - 1, a, b) @ (rows[1] @ omega)
+        u = np.linspace(0, 1, 7)
+        assert bernstein(len(local) - 1, u) @ local == pytest.approx(
+            bernstein(len(rows[1]) - 1, a + (b - a) * u) @ (rows[1] @ omega), abs=1e-9)
+
+
+@pytest.mark.parametrize("role", ["default", "iris"])
+def test_continuous_bound_is_above_the_dense_truth(role, rng):
+    """The proved bound for all t is at least the exact oracle's max of |u| at 401 times (sampling
+    confirms the proof), and is not vacuous (within 25 % of it)."""
+    from paamp_bench.certificate import check_certificate
+    from paamp_bench.certify import continuous_bound
+
+    lib = load_library(library_path(3, role), 3)
+    _, times, table = check_certificate(lib.certificate, lib.system, lib.A, lib.b, lib.row_start, by_time=True)
+    for i in rng.choice(lib.m, 3, replace=False):
+        A, b = lib.polytope(int(i))
+        bound, per = continuous_bound(lib.system, A, b, times, table[i])
+        dense = fast_torque_range(lib.system, A, b, np.linspace(0, lib.system.T, 401))[0].worst
+        assert dense <= bound + 1e-7
+        assert bound <= 1.25 * dense
+        assert np.all(per >= np.maximum(table[i][:-1], table[i][1:]))
