@@ -27,9 +27,13 @@ def test_library_covers_x0_and_xf(libraries, sid):
 
 
 @pytest.mark.parametrize("sid", sorted(SYSTEMS))
-def test_soundness_by_sampling_inside_polytopes(libraries, sid):
-    """At least 1e5 hit-and-run points inside the polytopes all respect |u(t_k)| <= u_max."""
-    lib = libraries[sid]
+@pytest.mark.parametrize("role", ["default", "certified-band", "iris"])
+def test_soundness_by_sampling_inside_polytopes(libraries, sid, role):
+    """At least 1e5 hit-and-run points inside the polytopes all respect |u(t_k)| <= u_max (sampling
+    confirms what the certificate proves)."""
+    from paamp_bench.library import library_path
+
+    lib = libraries[sid] if role == "default" else load_library(library_path(sid, role), sid)
     rng = np.random.default_rng(sid)
     per = int(np.ceil(100_000 / lib.m))
     worst = 0.0
