@@ -35,6 +35,7 @@ from functools import lru_cache
 import numpy as np
 
 from .certificate import lines_to_vertices, polygon_torque_range
+from .decompose import box_rows
 from .systems import System, get_system
 
 
@@ -50,11 +51,6 @@ class IrisSettings:
     tol: float = 0.02  # stop when the ellipsoid's volume grows by less than this fraction
     pull: float = 1.0  # compact polytope: lines on the level set 1 + pull (rho - 1); 1 is IRIS itself
     max_rows: int | None = None  # row budget of a region (None: none)
-
-
-def box_rows(system: System) -> tuple[np.ndarray, np.ndarray]:
-    n = system.n
-    return np.vstack([np.eye(n), -np.eye(n)]), np.concatenate([system.box_upper, -system.box_lower])
 
 
 def _vertices(lines: np.ndarray) -> np.ndarray:
