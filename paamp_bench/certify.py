@@ -71,7 +71,8 @@ def band_offsets(lo: np.ndarray, hi: np.ndarray, alpha: np.ndarray) -> tuple[np.
 
 @dataclass(frozen=True)
 class LinearTorqueBounds:
-    """u_k(omega) in [coef_k . omega + lower_k, coef_k . omega + upper_k] wherever q_k in [q_lo_k, q_hi_k]."""
+    """u_k(omega) in [coef_k . omega + lower_k, coef_k . omega + upper_k] wherever q_k in [q_lo_k, q_hi_k],
+    q_k = q_rows_k . omega (the samples, or any times)."""
 
     coef: np.ndarray  # (d, n)
     lower: np.ndarray  # (d,)
@@ -79,21 +80,23 @@ class LinearTorqueBounds:
     q_lo: np.ndarray  # (d,)
     q_hi: np.ndarray  # (d,)
     slopes: np.ndarray  # (d,) the band slopes alpha_k
+    q_rows: np.ndarray  # (d, n) the rows h_k of q at the bounded times
 
 
 def linear_torque_bounds(system: System, q_lo: np.ndarray, q_hi: np.ndarray,
-                         slopes: np.ndarray | None = None) -> LinearTorqueBounds:
-    """The band linear bounds of the torque at every sample, given the q intervals.
+                         slopes: np.ndarray | None = None, times: np.ndarray | None = None) -> LinearTorqueBounds:
+    """The band linear bounds of the torque at every sample (or at `times`), given the q intervals.
 
     `slopes` defaults to the chord slopes; any slope gives a sound band.
     """
     seg = system.segment
     p = seg.pendulum
+    H, G = (seg.sample_q_rows, seg.sample_qdd_rows) if times is None else (seg.q_rows(times), seg.qdd_rows(times))
     alpha = chord_slope(q_lo, q_hi) if slopes is None else np.asarray(slopes, dtype=float)
     beta_min, beta_max = band_offsets(q_lo, q_hi, alpha)
-    coef = p.inertia * seg.sample_qdd_rows + p.gravity_torque * alpha[:, None] * seg.sample_q_rows
+    coef = p.inertia * G + p.gravity_torque * alpha[:, None] * H
     return LinearTorqueBounds(coef, p.gravity_torque * beta_min, p.gravity_torque * beta_max,
-                              np.asarray(q_lo, float), np.asarray(q_hi, float), alpha)
+                              np.asarray(q_lo, float), np.asarray(q_hi, float), alpha, H)
 
 
 def q_intervals(system: System, lp: PolytopeLP) -> tuple[np.ndarray, np.ndarray]:
@@ -127,14 +130,15 @@ def certificate(system: System, A: np.ndarray, b: np.ndarray,
     return float(best_val.max()), best_slope
 
 
-def band_rows(system: System, bounds: LinearTorqueBounds, margin: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
-    """Rows (A, b) of {q_k in [q_lo, q_hi]} n {|linear bound_k| <= u_max - margin}.
+def band_rows(system: System, bounds: LinearTorqueBounds,
+              margin: float | np.ndarray = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+    """Rows (A, b) of {q_k in [q_lo, q_hi]} n {|linear bound_k| <= u_max - margin_k}.
 
-    Any polytope inside these rows is certified: the band holds on the q
-    intervals, and the linear bounds keep the torque within u_max.
+    Any polytope inside these rows is certified at the bounds' times: the band holds on the q
+    intervals, and the linear bounds keep the torque within u_max - margin.
     """
-    h = system.segment.sample_q_rows
-    u = system.u_max - margin
+    h = bounds.q_rows
+    u = system.u_max - np.asarray(margin, dtype=float)
     A = np.vstack([h, -h, bounds.coef, -bounds.coef])
     b = np.concatenate([bounds.q_hi, -bounds.q_lo, u - bounds.upper, u + bounds.lower])
     return A, b
@@ -403,39 +407,67 @@ def shadow_lines(A: np.ndarray, b: np.ndarray, S: np.ndarray, lp: PolytopeLP,
     raise ValueError("shadow refinement did not converge in 200 rounds")
 
 
-def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray | None = None,
-                       prune: bool = True) -> list[tuple[float, np.ndarray, float, np.ndarray]]:
-    """Certificate lines of one polytope: per time, the edges of its exact shadow (their outward normals,
-    offsets and LP multipliers), then, if `prune`, fewer lines while the polygon stays bounded and keeps
-    three quarters of its torque slack (every second line at once while that works, then one by one).
-    Returns (t, normal, offset, y) per line."""
+def own_lines(A: np.ndarray, S: np.ndarray, tol: float = 1e-10) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The rows of A that are lines of the (q_t, qdd_t) plane itself, A_i = a h + c g: each one, with
+    multiplier 1/|(a, c)| on its own row, is a certificate line (outward unit normal, y) at no LP cost.
+    Band polytopes are built from such rows, so for them these lines alone usually prove the time."""
+    coef, *_ = np.linalg.lstsq(S.T, A.T, rcond=None)  # (2, rows): A_i ~ S^T coef_i
+    resid = np.linalg.norm(S.T @ coef - A.T, axis=0)
+    scale = np.linalg.norm(coef, axis=0)
+    out = []
+    for i in np.flatnonzero((resid <= tol * np.linalg.norm(A, axis=1)) & (scale > 1e-12)):
+        y = np.zeros(len(A))
+        y[i] = 1.0 / scale[i]
+        out.append((coef[:, i] / scale[i], y))
+    return out
+
+
+def _lines_worst(system: System, lines, subset) -> float:
+    """max |u| over the polygon of the certificate lines in `subset` (inf if it is unbounded)."""
     from .certificate import lines_to_vertices, polygon_torque_range, positively_spanning
 
+    p = system.pendulum
+    N = np.array([lines[i][0] for i in subset])
+    if len(N) < 3 or not positively_spanning(N):
+        return np.inf
+    hi, _, lo, _ = polygon_torque_range(lines_to_vertices(N, np.array([lines[i][1] for i in subset])),
+                                        p.inertia, p.gravity_torque)
+    return max(hi, -lo)
+
+
+def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray | None = None,
+                       prune: bool = True, own_rows: bool = False) -> list[tuple[float, np.ndarray, float, np.ndarray]]:
+    """Certificate lines of one polytope, per time: if `own_rows`, the polytope's own rows in that time's
+    plane (`own_lines`) when they alone prove |u| <= u_max there (a band polytope's construction bound,
+    no LP); else the edges of its exact shadow (their
+    outward normals, offsets and LP multipliers), then, if `prune`, fewer lines while the polygon stays
+    bounded and keeps three quarters of its torque slack (every second line at once while that works,
+    then one by one). Returns (t, normal, offset, y) per line."""
     seg = system.segment
-    p = seg.pendulum
     times = seg.sample_times if times is None else np.asarray(times, dtype=float)
     lp = PolytopeLP(A, b)
     box = np.maximum(np.abs(system.box_lower), np.abs(system.box_upper))
     out = []
     for t, h, g in zip(times, seg.q_rows(times), seg.qdd_rows(times)):
         S = np.vstack([h, g])
-        lines = []
-        for nu, y in shadow_lines(A, b, S, lp):
+
+        def as_line(nu, y):
             # the offset the check will prove: b^T y plus what the residual can change over the box
             offset = float(b @ y + np.abs(A.T @ y - S.T @ nu) @ box)
-            lines.append((nu, offset + 1e-12 * (1.0 + abs(offset)), y))
+            return nu, offset + 1e-12 * (1.0 + abs(offset)), y
+
+        own = [as_line(nu, y) for nu, y in own_lines(A, S)] if own_rows else []
+        if own and _lines_worst(system, own, range(len(own))) <= system.u_max:
+            out += [(float(t), nu, c, y) for nu, c, y in own]  # the polytope's own rows prove it: no LP
+            continue
+        lines = [as_line(nu, y) for nu, y in shadow_lines(A, b, S, lp)]
 
         def worst(subset):
-            N = np.array([lines[i][0] for i in subset])
-            if not positively_spanning(N):
-                return np.inf
-            hi, _, lo, _ = polygon_torque_range(lines_to_vertices(N, np.array([lines[i][1] for i in subset])),
-                                                p.inertia, p.gravity_torque)
-            return max(hi, -lo)
+            return _lines_worst(system, lines, subset)
 
         keep = list(range(len(lines)))
         full = worst(keep)
-        if prune and full <= system.u_max:
+        if prune and not own_rows and full <= system.u_max:  # own_rows: keep the exact shadow's bound
             allowed = system.u_max - 0.75 * (system.u_max - full)
             for parity in (1, 0, 1, 0):
                 trial = [j for n, j in enumerate(keep) if n % 2 != parity]
@@ -450,22 +482,23 @@ def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.n
 
 
 def _derive_job(args):
-    system_id, A, b, times = args
+    system_id, A, b, times, own_rows = args
     from .systems import get_system
 
-    return derive_certificate(get_system(system_id), A, b, times)
+    return derive_certificate(get_system(system_id), A, b, times, own_rows=own_rows)
 
 
 def library_certificate(library, times: np.ndarray | None = None, workers: int | None = None,
-                        progress: bool | None = None):
-    """The Certificate of a whole library (every polytope at `times`, default the samples)."""
+                        progress: bool | None = None, own_rows: bool = False):
+    """The Certificate of a whole library (every polytope at `times`, default the samples; `own_rows`:
+    see `derive_certificate`)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
 
     from .certificate import Certificate
     from .progress import progress_bar
 
-    jobs = [(library.system.id, A, b, times) for A, b in library.polytopes()]
+    jobs = [(library.system.id, A, b, times, own_rows) for A, b in library.polytopes()]
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     desc = f"certificate system {library.system.id}"
     if workers > 1:

@@ -122,7 +122,8 @@ def cmd_decompose(args) -> int:
     lib = decompose(args.system, args.method, args.seed, workers=args.workers, progress=None)
     from .certify import library_certificate
 
-    lib.certificate = library_certificate(lib, workers=args.workers)
+    times = _certified_times(lib)
+    lib.certificate = library_certificate(lib, times, workers=args.workers, own_rows=times is not None)
     lib.save(out)
     facts = write_library_facts(lib)
     print(f"system {args.system}: {lib.m} certified polytopes ({args.method}, seed {args.seed}) "
@@ -137,13 +138,23 @@ def _load(args):
     return load_library(path, args.system)
 
 
+def _certified_times(lib):
+    """The times a library's certificate is derived at: its meta's `certified_times` (a continuous-time
+    library, proved by its own band rows: what its continuous-time bound was built on), else the samples."""
+    import numpy as np
+
+    times = lib.meta.get("certified_times")
+    return None if times is None else np.asarray(times, dtype=float)
+
+
 def cmd_certify(args) -> int:
     from .certify import library_certificate
     from .library import default_library_path, load_library
 
     path = Path(args.library) if args.library else default_library_path(args.system)
     lib = load_library(path, args.system, verify=False)
-    lib.certificate = library_certificate(lib, workers=args.workers)
+    times = _certified_times(lib)
+    lib.certificate = library_certificate(lib, times, workers=args.workers, own_rows=times is not None)
     lib.save(path)  # save re-checks it; A, b and row_start (the library's sha256) are unchanged
     bound = lib.proven_bounds
     times = len(set(lib.certificate.cert_time.tolist()))

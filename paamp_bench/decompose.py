@@ -48,7 +48,7 @@ from .library import PolytopeLibrary
 from .lp import PolytopeLP, chebyshev_ball, remove_redundant
 from .systems import System, get_system
 
-METHODS = ("paper", "certified-band", "iris")
+METHODS = ("paper", "certified-band", "iris", "ellipsoid-band", "continuous-band")
 
 
 @dataclass(frozen=True)
@@ -228,8 +228,8 @@ def decompose(system: System | int, method: str = "paper", seed: int = 0,
         raise InputError(f"unknown decomposition method {method!r}: choose from {', '.join(METHODS)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed!r}")
-    if method == "iris":
-        return _decompose_iris(system, int(seed), workers or min(2, os.cpu_count() or 1), progress)
+    if method in ("iris", "ellipsoid-band", "continuous-band"):
+        return _decompose_iris(system, method, int(seed), workers or min(2, os.cpu_count() or 1), progress)
     settings = settings or DecomposeSettings()
     t0 = time.perf_counter()
     seeds, states = seed_omegas(system, settings)
@@ -270,33 +270,87 @@ def decompose(system: System | int, method: str = "paper", seed: int = 0,
     )
 
 
-def _decompose_iris(system: System, seed: int, workers: int, progress: bool | None) -> PolytopeLibrary:
-    """Method `iris` (`paamp_bench.iris`): ellipsoid IRIS with exact separation, coverage-driven seeds."""
-    from .iris import IrisSettings, SeedingSettings, iris_library
+# the region budgets of the band methods (`iris.SeedingSettings`), and the continuous method's times:
+# 41 uniform times need margins of about 2 % of u_max for the interpolation bound (docs/formats.md)
+ELLIPSOID_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "certified-band"}
+CONTINUOUS_BAND_SEEDING = {"max_polytopes": 60, "free_fall_first": "grow", "pool_all": 5000, "pool_near": 2000}
+CONTINUOUS_BAND_TIMES = 41
+
+
+def _decompose_iris(system: System, method: str, seed: int, workers: int, progress: bool | None) -> PolytopeLibrary:
+    """Methods `iris`, `ellipsoid-band` and `continuous-band` (`paamp_bench.iris`): ellipsoid IRIS with
+    exact separation; ellipsoid-grown band polytopes pruned by the exact oracle; the same band polytopes
+    at 41 times with the margins that prove them for all t. All with coverage-driven seeds."""
+    from .iris import BandSettings, IrisSettings, SeedingSettings, iris_library
 
     try:
         import clarabel  # noqa: F401
         import cvxpy  # noqa: F401
     except ImportError:
-        raise InputError("method iris needs cvxpy and Clarabel for its ellipsoids: "
+        raise InputError(f"method {method} needs cvxpy and Clarabel for its ellipsoids: "
                          "pip install 'paamp-bench[build]'") from None
-    settings, seeding = IrisSettings(), SeedingSettings()
+    if method == "iris":
+        settings, seeding = IrisSettings(), SeedingSettings()
+    elif method == "ellipsoid-band":
+        settings, seeding = BandSettings(), SeedingSettings(**ELLIPSOID_BAND_SEEDING)
+    else:
+        settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False)
+        seeding = SeedingSettings(**CONTINUOUS_BAND_SEEDING)
     t0 = time.perf_counter()
     regions, facts = iris_library(system, seed, settings, seeding, workers, progress)
     if not regions:
-        raise RuntimeError(f"iris decomposition of system {system.id} produced no polytope")
+        raise RuntimeError(f"{method} decomposition of system {system.id} produced no polytope")
     balls = [chebyshev_ball(r["A"], r["b"]) for r in regions]
     A = np.vstack([r["A"] for r in regions])
     b = np.concatenate([r["b"] for r in regions])
     row_start = np.concatenate([[0], np.cumsum([len(r["b"]) for r in regions])]).astype(np.int64)
-    meta = {"method": "iris", "seed": seed, "settings": {**settings.__dict__, **seeding.__dict__},
+    settings_meta = {k: (list(v) if isinstance(v, tuple) else v)
+                     for k, v in {**settings.__dict__, **seeding.__dict__}.items()}
+    meta = {"method": method, "seed": seed, "settings": settings_meta,
             "mvie_solver": "Clarabel (through cvxpy): log-det cone program", **facts,
             "build_seconds": round(time.perf_counter() - t0, 3), "workers": workers}
+    if "rows_before_prune" in regions[0]:
+        meta["rows_before_prune_median"] = float(np.median([r["rows_before_prune"] for r in regions]))
+    if method == "continuous-band":  # the certificate must be derived at these times (cmd_decompose, certify)
+        from .iris import band_times
+
+        meta["certified_times"] = band_times(system, settings).tolist()
+        meta["margin_max_over_u_max"] = float(max(r["margins"].max() for r in regions) / system.u_max)
     return PolytopeLibrary(
         system, A, b, row_start, meta,
         seeds=np.array([r["seed"] for r in regions]),
         centres=np.array([c for c, _ in balls]), radii=np.array([r for _, r in balls]),
         certificates=np.array([r["polygon_worst"] for r in regions]))
+
+
+def uncut_audit(system: System, seed: int = 0, settings: DecomposeSettings | None = None,
+                points: int = 2000) -> dict:
+    """What the paper's method as written would give: the `paper` polytopes before the band cut
+    (steps 1-3 of the module docstring, the same seeds and random streams as `build_one`), each
+    audited by the exact oracle (max |u| at the samples, `certify.fast_torque_range`) and by `points`
+    hit-and-run points (the fraction of its volume where the torque limit fails at a sample)."""
+    from .certify import fast_torque_range
+    from .library import sample_polytope
+
+    settings = settings or DecomposeSettings()
+    seeds, _ = seed_omegas(system, settings)
+    worst, violating = [], []
+    for i, sd in enumerate(seeds):
+        rng = np.random.default_rng([seed, i])
+        A, b, _ = iris_sphere(system, sd, rng, settings)
+        A, b = remove_redundant(A, b)
+        centre, radius = chebyshev_ball(A, b)
+        if centre is None or radius < settings.min_radius:
+            continue
+        worst.append(fast_torque_range(system, A, b)[0].worst / system.u_max)
+        pts = sample_polytope(A, b, points, np.random.default_rng([seed, i, 1]), centre)
+        violating.append(float(np.mean(system.segment.max_abs_torque(pts) > system.u_max)))
+    worst, violating = np.array(worst), np.array(violating)
+    return {"polytopes": int(len(worst)), "unsound_polytopes": int(np.sum(worst > 1.0)),
+            "worst_ratio_max": float(worst.max()), "worst_ratio_median": float(np.median(worst)),
+            "violating_volume_mean": float(violating.mean()), "violating_volume_max": float(violating.max()),
+            "points_per_polytope": int(points),
+            "worst_ratio": np.round(worst, 6).tolist(), "violating_volume": np.round(violating, 6).tolist()}
 
 
 def _continuous_facts(library: PolytopeLibrary) -> dict:
@@ -338,4 +392,7 @@ def write_library_facts(library: PolytopeLibrary, samples: int = 100_000, audit:
         facts["torque_audit"] = old["torque_audit"]  # the same library: its audit still holds
     keep = not audit and old and "continuous_bound" in old
     facts["continuous_bound"] = old["continuous_bound"] if keep else _continuous_facts(library)
+    if library.meta.get("method") == "paper":  # the same seeds, before the band cut
+        kept = not audit and old and "uncut_audit" in old
+        facts["uncut_audit"] = old["uncut_audit"] if kept else uncut_audit(library.system, int(library.meta["seed"]))
     return write_facts(library, facts)

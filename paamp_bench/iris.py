@@ -29,7 +29,7 @@ rows), and the two steps alternate until the volume grows by less than `tol` (IR
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -277,6 +277,172 @@ def iris_region(system: System, seed: np.ndarray, settings: IrisSettings | None 
     return best
 
 
+# ---- ellipsoid-grown band polytopes: IRIS under a row budget of four rows per sample -------------
+@dataclass(frozen=True)
+class BandSettings:
+    """Knobs of one `ellipsoid-band` region; stored in the library's meta."""
+
+    start_widths: tuple[float, ...] = (0.1, 0.2, 0.4)  # q half-widths (rad) of the first band around the seed
+    scales: tuple[float, ...] = (1.2, 1.6, 2.2, 3.0)  # interval half-widths, in units of the ellipsoid's
+    iterations: int = 10
+    tol: float = 0.02  # stop when the ellipsoid's volume grows by less than this fraction
+    prune: bool = True
+    prune_margin: float = 5e-8  # a q-interval row is dropped only if the exact oracle keeps |u| <= u_max - margin
+    # (Nm; the band rows themselves hold |u| <= u_max - 1e-7, `certify.band_rows`)
+    start: str = "grow"  # "certified-band": no growth, the seed's certified-band polytope (then pruned)
+    times: int = 0  # 0: band rows at the d samples; J > 1: at J uniform times on [0, T], proved for all t
+    margin_rounds: int = 4  # continuous mode: rebuilds with the margins the interpolation bound asks for
+
+
+def band_times(system: System, settings: BandSettings) -> np.ndarray:
+    """The times the band rows hold at: the samples, or J uniform times on [0, T]."""
+    if settings.times:
+        return np.linspace(0.0, system.T, settings.times)
+    return system.segment.sample_times
+
+
+def band_polytope(system: System, q_lo: np.ndarray, q_hi: np.ndarray, times: np.ndarray | None = None,
+                  margin: float | np.ndarray = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+    """box n {q_k in [q_lo_k, q_hi_k]} n {the chord-slope band of those intervals, |u| <= u_max - margin_k}:
+    four rows per time, inside W_d at every one of `times` (default: the samples) by construction
+    (`certify.band_rows`)."""
+    from .certify import band_rows, linear_torque_bounds
+
+    base_A, base_b = box_rows(system)
+    A, b = band_rows(system, linear_torque_bounds(system, q_lo, q_hi, times=times), margin)
+    return np.vstack([base_A, A]), np.concatenate([base_b, b])
+
+
+def _grown(system: System, q_lo: np.ndarray, q_hi: np.ndarray, times, margin):
+    """(log det B, A, b, centre, B) of the band polytope of the intervals and its MVIE, or None."""
+    A, b = band_polytope(system, q_lo, q_hi, times, margin)
+    e = mvie(A, b)
+    if e is None:
+        return None
+    return float(np.linalg.slogdet(e[1])[1]), A, b, e[0], e[1]
+
+
+def prune_rows(system: System, A: np.ndarray, b: np.ndarray, candidates: np.ndarray, limit: float):
+    """Drop, one at a time in order, each candidate row whose removal keeps the exact torque range
+    (`certify.fast_torque_range`, the counter-example oracle) within `limit` at every sample. The
+    polytope only grows; each step is proved by the oracle, and the stored certificate proves the
+    result again on load."""
+    from .certify import fast_torque_range
+
+    keep = np.ones(len(b), dtype=bool)
+    for i in candidates:
+        keep[i] = False
+        try:
+            worst = fast_torque_range(system, A[keep], b[keep])[0].worst
+        except ValueError:  # an LP of the oracle failed (a very thin polytope): not proved, keep the row
+            worst = np.inf
+        if not worst <= limit:
+            keep[i] = True
+    return A[keep], b[keep]
+
+
+def _grow_band(system: System, seed: np.ndarray, settings: BandSettings, times: np.ndarray, margin):
+    """IRIS's alternation with band rows (see `band_region`); returns (iterations, A, b, centre, B) or None."""
+    h = system.segment.q_rows(times)
+    q_seed = h @ np.asarray(seed, float)
+    best = None
+    for w in settings.start_widths:
+        cand = _grown(system, q_seed - w, q_seed + w, times, margin)
+        if cand is not None and (best is None or cand[0] > best[0]):
+            best = cand
+    if best is None:
+        return None
+    it = 0
+    for it in range(1, settings.iterations + 1):
+        start = best
+        mid, half = h @ start[3], np.linalg.norm(h @ start[4], axis=1)
+        for s in settings.scales:
+            cand = _grown(system, mid - s * half, mid + s * half, times, margin)
+            if cand is not None and cand[0] > best[0]:
+                best = cand
+        if best[0] - start[0] < np.log1p(settings.tol):
+            break
+    return (it, *best[1:])
+
+
+def _certified_band(system: System, seed: np.ndarray):
+    """The `certified-band` polytope of a seed (`decompose.build_one`), as (0, A, b, centre, B) with the
+    Chebyshev ball for the ellipsoid, or None."""
+    from .decompose import DecomposeSettings, build_one
+
+    done = build_one((system.id, "certified-band", 0, 0, np.asarray(seed, float), DecomposeSettings()))
+    if done is None:
+        return None
+    return 0, done["A"], done["b"], done["centre"], done["radius"] * np.eye(system.n)
+
+
+def _interpolation_margins(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Per time, the largest D^2/8 max|u''| of its two intervals over P (`certify.continuous_bound`): the
+    margin below u_max at the times that makes the torque proved within u_max between them."""
+    from .certify import continuous_bound
+
+    at = np.zeros(len(times))  # continuous_bound adds the interpolation term to these endpoint bounds
+    _, per = continuous_bound(system, A, b, times, at)
+    return np.maximum(np.concatenate([per[:1], per]), np.concatenate([per, per[-1:]]))
+
+
+def band_region(system: System, seed: np.ndarray, settings: BandSettings | None = None) -> dict | None:
+    """One `ellipsoid-band` region: IRIS's alternation with the separation replaced by band rows.
+
+    Start: the band polytope of q_k(seed) +- w for each start width, keeping the largest MVIE. Then
+    alternate: from the MVIE {d + B v : |v| <= 1}, whose q_k ranges are h_k . d +- |B h_k|, form the
+    band polytope of the intervals h_k . d +- s |B h_k| for each scale s, and keep the one whose MVIE is
+    largest, until the volume grows by less than `tol`. Last, `prune_rows` drops the rows the exact
+    oracle shows are not needed (most are q-interval rows: the band holds on the polytope's own,
+    smaller q range). Four rows per sample at most, so d = 11 samples give at most 44 + box rows.
+
+    Continuous mode (`times` = J): band rows at J uniform times with margins mu_j below u_max, where
+    mu_j is (10 % above) the interpolation bound D^2/8 max|u''| of the intervals at t_j over the region
+    (`certify.continuous_bound`); the region is regrown with those margins until u_max - mu plus the
+    interpolation bound is within u_max on every interval, so |u(t)| <= u_max is proved for every t
+    in [0, T] from the band rows alone (at most `margin_rounds` rebuilds, else None)."""
+    from .certify import continuous_bound, fast_torque_range
+    from .lp import remove_redundant
+
+    settings = settings or BandSettings()
+    times = band_times(system, settings)
+    margin = np.full(len(times), 1e-7)
+    for _ in range(max(1, settings.margin_rounds if settings.times else 1)):
+        grown = _certified_band(system, seed) if settings.start == "certified-band" else \
+            _grow_band(system, seed, settings, times, margin)
+        if grown is None:
+            return None
+        it, A, b, centre, B = grown
+        A, b = remove_redundant(A, b)
+        if not settings.times:
+            break
+        # the bound at each time is the band's own, u_max - margin (what the certificate's own rows prove)
+        bound, _ = continuous_bound(system, A, b, times, system.u_max - margin + 1e-9)
+        if bound <= system.u_max * (1.0 - 1e-6):
+            break
+        margin = np.maximum(margin, 1.1 * _interpolation_margins(system, A, b, times) + 1e-7)
+    else:
+        return None
+    rows_before = len(b)
+    if settings.prune and not settings.times:
+        # the q-interval rows (+-h_k): the band rows need them only where the polytope's own q range is wider
+        h = system.segment.sample_q_rows
+        unit_h = h / np.linalg.norm(h, axis=1, keepdims=True)
+        unit_A = A / np.linalg.norm(A, axis=1, keepdims=True)
+        interval_rows = np.flatnonzero(np.max(np.abs(unit_A @ unit_h.T), axis=1) > 1 - 1e-12)
+        A, b = prune_rows(system, A, b, interval_rows, system.u_max - settings.prune_margin)
+    try:
+        worst = fast_torque_range(system, A, b)[0].worst
+    except ValueError:  # the oracle's LPs fail on this polytope (numerically empty or flat): no region
+        return None
+    out = {"A": A, "b": b, "centre": centre, "B": B, "iterations": it, "rows_before_prune": rows_before,
+           "polygon_worst": worst}
+    if settings.times:
+        out["margins"] = margin
+        out["continuous_bound"] = bound
+    return out
+
+
 # ---- coverage-driven seeding: the library ----------------------------------------------------------
 @dataclass(frozen=True)
 class SeedingSettings:
@@ -289,6 +455,10 @@ class SeedingSettings:
     target_all: float = 0.95
     target_near: float = 0.98
     batch: int = 2  # seeds grown in parallel per round
+    near_weight: float = 1.0  # a near pool's shortfall counts this many times when the next seed is picked
+    # regions from the free-fall seeds (`decompose.seed_omegas`, random order) first: "" none, "grow" grown
+    # from them, "certified-band" their certified-band polytopes (pruned, when the regions are band regions)
+    free_fall_first: str = ""
 
 
 def _region_job(args):
@@ -296,7 +466,8 @@ def _region_job(args):
     import warnings
 
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-    return iris_region(get_system(system_id), seed, settings)
+    grow = band_region if isinstance(settings, BandSettings) else iris_region
+    return grow(get_system(system_id), seed, settings)
 
 
 def seed_pools(system: System, seed: int, seeding: SeedingSettings) -> dict[str, np.ndarray]:
@@ -311,12 +482,13 @@ def seed_pools(system: System, seed: int, seeding: SeedingSettings) -> dict[str,
     return pools
 
 
-def iris_library(system: System, seed: int = 0, settings: IrisSettings | None = None,
+def iris_library(system: System, seed: int = 0, settings: IrisSettings | BandSettings | None = None,
                  seeding: SeedingSettings | None = None, workers: int = 1,
                  progress: bool | None = None) -> tuple[list[dict], dict]:
-    """Coverage-driven IRIS: grow regions from seed points no region covers yet, near x0 and xf first
-    (the pool furthest below its target, near pools weighted), until every pool meets its target or
-    the polytope budget is spent; then drop regions that cover no seed point alone.
+    """Coverage-driven IRIS: if `free_fall_first`, grow regions from the free-fall seeds first; then from
+    seed points no region covers yet, near x0 and xf first (the pool furthest below its target, near
+    pools weighted), until every pool meets its target or the polytope budget is spent; then drop
+    regions that cover no seed point alone.
 
     Returns the regions (dicts of `iris_region`, with the seed) and build facts."""
     from concurrent.futures import ProcessPoolExecutor
@@ -334,10 +506,38 @@ def iris_library(system: System, seed: int = 0, settings: IrisSettings | None = 
     targets = {"all": seeding.target_all, "x0": seeding.target_near, "xf": seeding.target_near}
     bar = progress_bar(None, total=seeding.max_polytopes, desc=f"iris system {system.id}", enable=progress)
     pool_exec = ProcessPoolExecutor(max_workers=workers) if workers > 1 else None
+
+    def grow(seeds: np.ndarray, how) -> None:
+        nonlocal failed
+        jobs = [(system.id, sd, how) for sd in seeds]
+        results = list(pool_exec.map(_region_job, jobs)) if pool_exec else [_region_job(j) for j in jobs]
+        for sd, res in zip(seeds, results):
+            if res is None:
+                failed += 1
+                continue
+            res["seed"] = sd
+            regions.append(res)
+            bar.update(1)
+            for k, pts in pools.items():
+                covered[k] |= np.all(pts @ res["A"].T <= res["b"] + 1e-9, axis=1)
+
     try:
+        if seeding.free_fall_first:
+            # free-fall seeds (u = 0) lie mid-band, where regions grow largest; random points of W_d
+            # mostly lie near its boundary, since W_d is thin
+            from .decompose import DecomposeSettings, seed_omegas
+
+            first, _ = seed_omegas(system, DecomposeSettings())
+            first = first[rng.permutation(len(first))][:seeding.max_polytopes]
+            first_settings = settings
+            if seeding.free_fall_first == "certified-band" and isinstance(settings, BandSettings):
+                first_settings = replace(settings, start="certified-band")
+            step = max(seeding.batch, workers)
+            for start in range(0, len(first), step):
+                grow(first[start:start + step], first_settings)
         while len(regions) < seeding.max_polytopes:
             short = {k: targets[k] - covered[k].mean() for k in pools}
-            region = max(short, key=short.get)
+            region = max(short, key=lambda k: short[k] * (1.0 if k == "all" else seeding.near_weight))
             if short[region] <= 0:
                 break
             open_ = np.flatnonzero(~covered[region] & ~tried[region])
@@ -346,17 +546,7 @@ def iris_library(system: System, seed: int = 0, settings: IrisSettings | None = 
             picks = rng.choice(open_, size=min(seeding.batch, len(open_), seeding.max_polytopes - len(regions)),
                                replace=False)
             tried[region][picks] = True
-            jobs = [(system.id, pools[region][j], settings) for j in picks]
-            results = list(pool_exec.map(_region_job, jobs)) if pool_exec else [_region_job(j) for j in jobs]
-            for j, res in zip(picks, results):
-                if res is None:
-                    failed += 1
-                    continue
-                res["seed"] = pools[region][j]
-                regions.append(res)
-                bar.update(1)
-                for k, pts in pools.items():
-                    covered[k] |= np.all(pts @ res["A"].T <= res["b"] + 1e-9, axis=1)
+            grow(pools[region][picks], settings)
     finally:
         bar.close()
         if pool_exec:

@@ -257,6 +257,21 @@ def table_decompositions(cells: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows).rename(columns=lambda c: c.replace("|", "\\|"))
 
 
+def table_uncut(facts: dict[int, dict | None]) -> pd.DataFrame:
+    """Per system: the stored audit of the paper's polytopes before the band cut (`uncut_audit` facts)."""
+    rows = []
+    for sid, f in sorted(facts.items()):
+        a = (f or {}).get("uncut_audit")
+        if not a:
+            continue
+        rows.append({"W #": sid, "polytopes": a["polytopes"], "unsound": a["unsound_polytopes"],
+                     "exact max |u|/u_max (max)": _fmt(a["worst_ratio_max"], 3),
+                     "exact max |u|/u_max (median)": _fmt(a["worst_ratio_median"], 3),
+                     "violating volume (mean)": _fmt(a["violating_volume_mean"], 4),
+                     "violating volume (max)": _fmt(a["violating_volume_max"], 4)})
+    return pd.DataFrame(rows).rename(columns=lambda c: c.replace("|", "\\|"))
+
+
 def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
     sel = c[c.method == "bnb"]
@@ -355,7 +370,8 @@ SECTIONS = (
      "`default`: the IRIS-NP sphere variant (paper Sec. V-B), certified by band cuts; `certified-band`: built "
      "certified from the linear torque bounds around each seed; `iris`: IRIS with maximum-volume inscribed "
      "ellipsoids and exact separation in each sample's (q, qdd) plane, seeded where W_d is not yet covered "
-     "(`paamp_bench/iris.py`). Coverage is of the held-out reference sample; `proved` is the stored "
+     "(`paamp_bench/iris.py`); `ellipsoid-band`: the same growth and seeds with at most four band rows per "
+     "sample, q-interval rows the exact oracle shows are not needed removed. Coverage is of the held-out reference sample; `proved` is the stored "
      "certificate at the samples, `all t` what it proves for every t in [0, T] (docs/formats.md, "
      "\"Between the certified times\"), `exact ... dense` the oracle's true max at 51 times per segment; "
      "the direct-search l is found on W_d without any library."),
@@ -541,6 +557,15 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
                       "each polytope at the d sample times (what the certificate proves <= u_max) and at evenly "
                       "spaced times in [0, T] (exact at those times, not proved between them).",
                       table_library_stats({role: library_facts(role) for role in roles}))
+    uncut = table_uncut(facts)
+    if len(uncut):
+        parts += _section("The paper's method as written: its polytopes before the band cut",
+                          "The `paper` decomposition's IRIS polytopes from the same seeds and random streams, "
+                          "before the band cut that makes them sound (`decompose.uncut_audit`): `unsound` have "
+                          "a sample time where the exact oracle's max |u| exceeds u_max; `violating volume` is "
+                          "the fraction of hit-and-run points inside a polytope where |u(t_k)| > u_max at some "
+                          "sample (mean and max over polytopes). What a library built by the paper's method "
+                          "alone would have been.", uncut)
     parts += _section("What a status means", "",
                       pd.DataFrame([{"status": k, "meaning": v} for k, v in STATUS_MEANING.items()]))
     atomic_write(out, "\n".join(parts) + "\n")

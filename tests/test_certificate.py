@@ -9,7 +9,7 @@ from paamp_bench.certificate import (Certificate, CertificateError, check_certif
                                      polygon_torque_range, positively_spanning)
 from paamp_bench.certify import derive_certificate, fast_torque_range
 from paamp_bench.errors import LibraryError
-from paamp_bench.library import PolytopeLibrary, library_path, load_library
+from paamp_bench.library import PolytopeLibrary, library_path, load_library, sample_polytope
 from paamp_bench.systems import SYSTEMS, get_system
 
 INERTIA, GRAVITY = 0.1, 0.981
@@ -59,7 +59,7 @@ def test_polygon_torque_range_against_dense_evaluation(rng):
         assert u.min() >= lo - 1e-12 and lo >= u.min() - 1e-6
 
 
-ROLES = ("default", "certified-band", "iris")
+ROLES = ("default", "certified-band", "iris", "ellipsoid-band")
 
 
 @pytest.mark.parametrize("sid", [1, 5, 8])
@@ -262,3 +262,82 @@ def test_continuous_bound_is_above_the_dense_truth(role, rng):
         assert dense <= bound + 1e-7
         assert bound <= 1.25 * dense
         assert np.all(per >= np.maximum(table[i][:-1], table[i][1:]))
+
+
+# ---- ellipsoid-grown band polytopes -----------------------------------------------------------------
+def test_band_region_is_sound_holds_its_ellipsoid_and_pruning_only_grows_it():
+    """One `ellipsoid-band` region: at most four rows per sample plus box rows; the exact oracle keeps it
+    inside W_d; its MVIE lies inside; it has no more rows than before pruning
+    (pruning removes rows, never adds); every row is a box, q-interval or band row."""
+    from paamp_bench.decompose import DecomposeSettings, box_rows, seed_omegas
+    from paamp_bench.iris import BandSettings, band_region
+
+    s = get_system(8)
+    seeds, _ = seed_omegas(s, DecomposeSettings())
+    r = band_region(s, seeds[len(seeds) // 2], BandSettings(iterations=3))
+    assert len(r["b"]) <= r["rows_before_prune"] <= 4 * s.d + 2 * s.n
+    exact = fast_torque_range(s, r["A"], r["b"])[0].worst
+    assert exact == pytest.approx(r["polygon_worst"], abs=1e-9) and exact <= s.u_max
+    d, B = r["centre"], r["B"]
+    assert np.all(np.linalg.norm(r["A"] @ B, axis=1) + r["A"] @ d <= r["b"] + 1e-9)
+    # every row of the pruned polytope is a box row, a band row or a q-interval row of some sample
+    h = s.segment.sample_q_rows
+    unit = r["A"] / np.linalg.norm(r["A"], axis=1, keepdims=True)
+    box_A, _ = box_rows(s)
+    interval = np.max(np.abs(unit @ (h / np.linalg.norm(h, axis=1, keepdims=True)).T), axis=1) > 1 - 1e-12
+    boxlike = np.max(np.abs(unit @ box_A.T), axis=1) > 1 - 1e-12
+    assert np.count_nonzero(interval) <= 2 * s.d and np.count_nonzero(~interval & ~boxlike) <= 2 * s.d
+
+
+def test_prune_rows_keeps_exactly_the_rows_the_torque_needs():
+    """Offered every band row of a band polytope, `prune_rows` returns a polytope the exact oracle keeps
+    within the limit, in which each band row still there is needed: dropping it alone breaks the limit."""
+    from paamp_bench.decompose import DecomposeSettings, seed_omegas
+    from paamp_bench.iris import band_polytope, prune_rows
+
+    s = get_system(8)
+    seeds, _ = seed_omegas(s, DecomposeSettings())
+    q = s.segment.sample_q_rows @ seeds[len(seeds) // 2]
+    A, b = band_polytope(s, q - 0.2, q + 0.2)
+    nbox, d = 2 * s.n, s.d
+    band = np.arange(nbox + 2 * d, nbox + 4 * d)  # after the box and q-interval rows (certify.band_rows)
+    limit = s.u_max - 5e-8
+    A2, b2 = prune_rows(s, A, b, band, limit)
+    assert len(b2) < len(b)  # some band rows are implied by the others' samples
+    assert fast_torque_range(s, A2, b2)[0].worst <= limit
+    kept = [i for i in range(len(b2)) if any(np.array_equal(A2[i], A[j]) and b2[i] == b[j] for j in band)]
+    assert kept
+    for i in kept:
+        keep = np.ones(len(b2), dtype=bool)
+        keep[i] = False
+        assert fast_torque_range(s, A2[keep], b2[keep])[0].worst > limit
+
+
+@pytest.mark.parametrize("sid", sorted(SYSTEMS))
+def test_ellipsoid_band_library_is_sound_and_has_fewer_rows_than_certified_band(sid):
+    """The committed `ellipsoid-band` library: certified (checked on load), and its median rows per
+    polytope no more than `certified-band`'s (what it is for)."""
+    lib = load_library(library_path(sid, "ellipsoid-band"), sid)
+    cb = load_library(library_path(sid, "certified-band"), sid)
+    assert lib.meta["method"] == "ellipsoid-band" and lib.m >= 20
+    assert lib.proven_bounds.max() <= lib.system.u_max
+    assert np.median(lib.rows_per_polytope) <= np.median(cb.rows_per_polytope)
+
+
+def test_own_lines_are_exact_certificate_lines():
+    """`own_lines` on a certified-band polytope: each line's multipliers reproduce it exactly
+    (A^T y = S^T nu, y >= 0), and at each sample its band rows alone prove |u| <= u_max."""
+    from paamp_bench.certify import _lines_worst, own_lines
+
+    lib = load_library(library_path(8, "certified-band"), 8)
+    A, b = lib.polytope(0)
+    seg = lib.system.segment
+    proved = 0
+    for k in range(lib.system.d):
+        S = np.vstack([seg.sample_q_rows[k], seg.sample_qdd_rows[k]])
+        lines = own_lines(A, S)
+        for nu, y in lines:
+            assert np.all(y >= 0) and np.linalg.norm(A.T @ y - S.T @ nu) <= 1e-9
+        full = [(nu, float(b @ y), y) for nu, y in lines]
+        proved += _lines_worst(lib.system, full, range(len(full))) <= lib.system.u_max
+    assert proved >= 1  # the band's own rows prove some samples without any LP

@@ -13,7 +13,7 @@ from paamp_bench.errors import LibraryError
 from paamp_bench.library import (default_library_path, library_stats, load_library, reaches,
                                  sample_polytope)
 from paamp_bench.lp import chebyshev_ball, remove_redundant
-from paamp_bench.systems import SYSTEMS
+from paamp_bench.systems import SYSTEMS, get_system
 
 X0, XF = np.zeros(2), np.array([np.pi, 0.0])
 
@@ -27,7 +27,7 @@ def test_library_covers_x0_and_xf(libraries, sid):
 
 
 @pytest.mark.parametrize("sid", sorted(SYSTEMS))
-@pytest.mark.parametrize("role", ["default", "certified-band", "iris"])
+@pytest.mark.parametrize("role", ["default", "certified-band", "iris", "ellipsoid-band"])
 def test_soundness_by_sampling_inside_polytopes(libraries, sid, role):
     """At least 1e5 hit-and-run points inside the polytopes all respect |u(t_k)| <= u_max (sampling
     confirms what the certificate proves)."""
@@ -266,3 +266,19 @@ def test_meta_lies_about_system(copy8):
     _rewrite(copy8, meta=np.array(json.dumps(meta)))
     with pytest.raises(LibraryError, match="differ from Table-I system 8"):
         load_library(copy8)
+
+
+def test_uncut_paper_polytopes_are_unsound_and_sampling_agrees_with_the_oracle():
+    """The paper's polytopes before the band cut (`decompose.uncut_audit`) break the torque limit, and
+    the two audits agree: a polytope where sampling finds violating volume has an exact max |u| above
+    u_max (sampling cannot find a violation the oracle misses), and the committed facts hold the audit."""
+    from paamp_bench.decompose import uncut_audit
+    from paamp_bench.library import library_path, read_facts
+
+    a = uncut_audit(get_system(3), points=400)
+    worst, vol = np.array(a["worst_ratio"]), np.array(a["violating_volume"])
+    assert a["polytopes"] == len(worst) >= 20 and a["unsound_polytopes"] == int(np.sum(worst > 1))
+    assert a["unsound_polytopes"] >= 1 and vol.max() > 0
+    assert np.all(worst[vol > 0] > 1.0)
+    stored = read_facts(library_path(3))["uncut_audit"]
+    assert stored["polytopes"] == a["polytopes"] and stored["worst_ratio"] == pytest.approx(a["worst_ratio"], abs=1e-5)
