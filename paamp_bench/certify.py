@@ -252,6 +252,8 @@ class SliceLP:
 
         self.m = len(b)
         self.n = A.shape[1]
+        self.A, self.b = A, b
+        self._h_row = self._g = None
         self.h = new_highs()
         self.h.setOptionValue("presolve", "off")
         rows = np.vstack([A, np.zeros(self.n)])
@@ -265,6 +267,7 @@ class SliceLP:
         """Load the slice row h and the objective g (maximised)."""
         import scipy.sparse as sp
 
+        self._h_row, self._g = np.asarray(h, dtype=float), np.asarray(g, dtype=float)
         self.h.deleteRows(1, np.array([self.m], dtype=np.int32))
         row = sp.csr_matrix(np.asarray(h, dtype=float)[None, :])
         self.h.addRow(0.0, 0.0, row.nnz, row.indices.astype(np.int32), row.data)
@@ -277,10 +280,27 @@ class SliceLP:
         if self.h.getModelStatus() != self._optimal:  # a warm start can fail at a range's very end: cold
             self.h.clearSolver()
             self.h.run()
+        if self.h.getModelStatus() != self._optimal:  # a numerical failure on a large thin polytope:
+            self.h.setOptionValue("presolve", "on")  # once more, cold and presolved
+            self.h.clearSolver()
+            self.h.run()
+            self.h.setOptionValue("presolve", "off")
         if self.h.getModelStatus() != self._optimal:
-            raise ValueError(f"slice LP at q = {theta}: {self.h.modelStatusToString(self.h.getModelStatus())}")
+            return self._fresh(theta)
         info = self.h.getInfo()
         return float(info.objective_function_value), float(self.h.getSolution().row_dual[self.m])
+
+    def _fresh(self, theta: float) -> tuple[float, float]:
+        """The same slice LP in a new solver (scipy's HiGHS interface), for when the warm object fails
+        numerically (it does, rarely, on polytopes of 150+ nearly parallel rows)."""
+        from scipy.optimize import linprog
+
+        res = linprog(-self._g, A_ub=self.A, b_ub=self.b, A_eq=self._h_row[None, :], b_eq=[float(theta)],
+                      bounds=(None, None), method="highs")
+        if res.status != 0:
+            raise ValueError(f"slice LP at q = {theta}: {res.message}")
+        # linprog minimises -g . omega: its equality marginal is d(min)/d(theta), so F' = -marginal
+        return float(-res.fun), float(-res.eqlin.marginals[0])
 
 
 def _slice_max(value, lo: float, hi: float, inertia: float, gravity: float, tol: float) -> tuple[float, float, int]:
@@ -336,17 +356,26 @@ def fast_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
         # pull the ends in by 1e-8 of the range: the range LPs are exact only to the solver's feasibility
         # tolerance, and at the very ends the slice LP can then be infeasible (F is Lipschitz there,
         # so the extremes move by about 1e-8 times its slope)
-        pad = 1e-8 * max(1.0, float(qhi[k] - qlo[k]))
-        lo, hi = float(qlo[k]) + pad, float(qhi[k]) - pad
-        if hi < lo:
-            lo = hi = 0.5 * float(qlo[k] + qhi[k])
-        sl.set_direction(H[k], G[k])
-        # min u = -max(-I qdd - G sin q) = -max(I (-qdd) + G sin(-q)): the same search on (-q, -qdd)
-        out[0, k], out[1, k], n1 = _slice_max(sl.value, lo, hi, p.inertia, p.gravity_torque, tol)
-        sl.set_direction(-H[k], -G[k])
-        v, th, n2 = _slice_max(sl.value, -hi, -lo, p.inertia, p.gravity_torque, tol)
-        out[2, k], out[3, k] = -v, -th
-        lps += n1 + n2
+        # (1e-6 where even a fresh solver finds a slice at 1e-8 infeasible: the extremes move by that
+        # times F's slope, which only the rare polytopes of 150+ nearly parallel rows need)
+        for rel in (1e-8, 1e-6):
+            pad = rel * max(1.0, float(qhi[k] - qlo[k]))
+            lo, hi = float(qlo[k]) + pad, float(qhi[k]) - pad
+            if hi < lo:
+                lo = hi = 0.5 * float(qlo[k] + qhi[k])
+            try:
+                sl.set_direction(H[k], G[k])
+                # min u = -max(-I qdd - G sin q) = -max(I (-qdd) + G sin(-q)): the same search on (-q, -qdd)
+                out[0, k], out[1, k], n1 = _slice_max(sl.value, lo, hi, p.inertia, p.gravity_torque, tol)
+                sl.set_direction(-H[k], -G[k])
+                v, th, n2 = _slice_max(sl.value, -hi, -lo, p.inertia, p.gravity_torque, tol)
+            except ValueError:
+                if rel == 1e-6:
+                    raise
+                continue
+            out[2, k], out[3, k] = -v, -th
+            lps += n1 + n2
+            break
     return TorqueRange(times, out[0], out[1], out[2], out[3]), lps
 
 

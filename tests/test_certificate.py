@@ -59,7 +59,7 @@ def test_polygon_torque_range_against_dense_evaluation(rng):
         assert u.min() >= lo - 1e-12 and lo >= u.min() - 1e-6
 
 
-ROLES = ("default", "certified-band", "iris", "ellipsoid-band")
+ROLES = ("default", "certified-band", "iris", "ellipsoid-band", "continuous")
 
 
 @pytest.mark.parametrize("sid", [1, 5, 8])
@@ -341,3 +341,53 @@ def test_own_lines_are_exact_certificate_lines():
         full = [(nu, float(b @ y), y) for nu, y in lines]
         proved += _lines_worst(lib.system, full, range(len(full))) <= lib.system.u_max
     assert proved >= 1  # the band's own rows prove some samples without any LP
+
+
+def _dense_torque(system, omegas: np.ndarray, count: int) -> np.ndarray:
+    """|u| of each omega at `count` uniform times on [0, T] (the model's rows, numpy only)."""
+    seg = system.segment
+    t = np.linspace(0.0, system.T, count)
+    p = seg.pendulum
+    q, a = omegas @ seg.q_rows(t).T, omegas @ seg.qdd_rows(t).T
+    return np.abs(p.inertia * a + p.gravity_torque * np.sin(q))
+
+
+@pytest.mark.parametrize("sid", sorted(SYSTEMS))
+def test_continuous_library_is_proved_for_all_t(sid):
+    """The committed continuous-time library: the stored certificate (checked on load) and the
+    interpolation bound prove |u(t)| <= u_max for every t in [0, T] on every polytope; sampling confirms
+    it on a 201-point time grid for 10^5 interior points, and the exact oracle at 401 times on three
+    polytopes."""
+    from paamp_bench.certify import library_continuous_bounds
+
+    lib = load_library(library_path(sid, "continuous"), sid)
+    assert lib.meta["method"] == "continuous-band" and len(lib.meta["certified_times"]) >= 21
+    assert library_continuous_bounds(lib).max() <= lib.system.u_max
+    rng = np.random.default_rng(sid)
+    per = int(np.ceil(100_000 / lib.m))
+    worst = 0.0
+    for i in range(lib.m):
+        A, b = lib.polytope(i)
+        pts = sample_polytope(A, b, per, rng, lib.centres[i])
+        worst = max(worst, float(_dense_torque(lib.system, pts, 201).max()))
+    assert worst <= lib.system.u_max
+    dense = np.linspace(0.0, lib.system.T, 401)
+    for i in rng.choice(lib.m, 3, replace=False):
+        A, b = lib.polytope(int(i))
+        assert fast_torque_range(lib.system, A, b, dense)[0].worst <= lib.system.u_max
+
+
+def test_slice_lp_fallback_agrees_with_the_warm_solver():
+    """SliceLP's fresh-solver fallback (scipy's HiGHS) gives the warm object's F(theta) and supergradient."""
+    from paamp_bench.certify import SliceLP
+    from paamp_bench.lp import PolytopeLP
+
+    lib = load_library(library_path(8, "ellipsoid-band"), 8)
+    A, b = lib.polytope(3)
+    seg = lib.system.segment
+    for k in (0, 5, 10):
+        sl = SliceLP(A, b)
+        sl.set_direction(seg.sample_q_rows[k], seg.sample_qdd_rows[k])
+        lo, hi = PolytopeLP(A, b).ranges(seg.sample_q_rows[k:k + 1])
+        for theta in np.linspace(lo[0], hi[0], 6)[1:-1]:
+            assert sl._fresh(theta) == pytest.approx(sl.value(theta), rel=1e-7, abs=1e-7)
