@@ -386,10 +386,20 @@ def _interpolation_margins(system: System, A: np.ndarray, b: np.ndarray, times: 
     return np.maximum(np.concatenate([per[:1], per]), np.concatenate([per, per[-1:]]))
 
 
+def _interval_rows(system: System, A: np.ndarray) -> np.ndarray:
+    """Indices of the q-interval rows (+-h_k at a sample) of A: the band rows need them only where the
+    polytope's own q range would otherwise be wider than the interval."""
+    h = system.segment.sample_q_rows
+    unit_h = h / np.linalg.norm(h, axis=1, keepdims=True)
+    unit_A = A / np.linalg.norm(A, axis=1, keepdims=True)
+    return np.flatnonzero(np.max(np.abs(unit_A @ unit_h.T), axis=1) > 1 - 1e-12)
+
+
 def band_region(system: System, seed: np.ndarray, settings: BandSettings | None = None) -> dict | None:
     """One `ellipsoid-band` region: IRIS's alternation with the separation replaced by band rows.
 
-    Start: the band polytope of q_k(seed) +- w for each start width, keeping the largest MVIE. Then
+    Start (`start` "grow"): the band polytope of q_k(seed) +- w for each start width, keeping the
+    largest MVIE ("certified-band": the seed's certified-band polytope, and no growth). Then
     alternate: from the MVIE {d + B v : |v| <= 1}, whose q_k ranges are h_k . d +- |B h_k|, form the
     band polytope of the intervals h_k . d +- s |B h_k| for each scale s, and keep the one whose MVIE is
     largest, until the volume grows by less than `tol`. Last, `prune_rows` drops the rows the exact
@@ -425,12 +435,7 @@ def band_region(system: System, seed: np.ndarray, settings: BandSettings | None 
         return None
     rows_before = len(b)
     if settings.prune and not settings.times:
-        # the q-interval rows (+-h_k): the band rows need them only where the polytope's own q range is wider
-        h = system.segment.sample_q_rows
-        unit_h = h / np.linalg.norm(h, axis=1, keepdims=True)
-        unit_A = A / np.linalg.norm(A, axis=1, keepdims=True)
-        interval_rows = np.flatnonzero(np.max(np.abs(unit_A @ unit_h.T), axis=1) > 1 - 1e-12)
-        A, b = prune_rows(system, A, b, interval_rows, system.u_max - settings.prune_margin)
+        A, b = prune_rows(system, A, b, _interval_rows(system, A), system.u_max - settings.prune_margin)
     try:
         worst = fast_torque_range(system, A, b)[0].worst
     except ValueError:  # the oracle's LPs fail on this polytope (numerically empty or flat): no region

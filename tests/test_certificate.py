@@ -391,3 +391,20 @@ def test_slice_lp_fallback_agrees_with_the_warm_solver():
         lo, hi = PolytopeLP(A, b).ranges(seg.sample_q_rows[k:k + 1])
         for theta in np.linspace(lo[0], hi[0], 6)[1:-1]:
             assert sl._fresh(theta) == pytest.approx(sl.value(theta), rel=1e-7, abs=1e-7)
+
+
+def test_committed_ellipsoid_band_polytopes_rebuild_from_their_seeds():
+    """Determinism against the committed file: the first two regions of system 7's library (free-fall
+    seeds, `certified-band` start, then pruning) are rebuilt exactly from their stored seeds."""
+    from dataclasses import replace
+
+    from paamp_bench.iris import BandSettings, band_region
+
+    lib = load_library(library_path(7, "ellipsoid-band"), 7)
+    settings = replace(BandSettings(**{k: tuple(v) if isinstance(v, list) else v
+                                       for k, v in lib.meta["settings"].items() if k in BandSettings.__dataclass_fields__}),
+                       start="certified-band")
+    for i in range(2):
+        r = band_region(lib.system, lib.seeds[i], settings)
+        A, b = lib.polytope(i)
+        assert np.array_equal(r["A"], A) and np.array_equal(r["b"], b)
