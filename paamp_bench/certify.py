@@ -252,8 +252,7 @@ class SliceLP:
 
         self.m = len(b)
         self.n = A.shape[1]
-        self.A, self.b = A, b
-        self._h_row = self._g = None
+        self.A, self.b = A, b  # for the fresh-solver fallback (`_fresh`)
         self.h = new_highs()
         self.h.setOptionValue("presolve", "off")
         rows = np.vstack([A, np.zeros(self.n)])
@@ -357,7 +356,8 @@ def fast_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
         # tolerance, and at the very ends the slice LP can then be infeasible (F is Lipschitz there,
         # so the extremes move by about 1e-8 times its slope)
         # (1e-6 where even a fresh solver finds a slice at 1e-8 infeasible: the extremes move by that
-        # times F's slope, which only the rare polytopes of 150+ nearly parallel rows need)
+        # times F's slope, which only the rare polytopes of 150+ nearly parallel rows need; the oracle is
+        # then exact only to that, and no library relies on it alone: the stored certificate decides)
         for rel in (1e-8, 1e-6):
             pad = rel * max(1.0, float(qhi[k] - qlo[k]))
             lo, hi = float(qlo[k]) + pad, float(qhi[k]) - pad
