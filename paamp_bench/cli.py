@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .errors import InputError
 from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, systems_table
-from .decompose import METHODS as DECOMPOSE_METHODS
+from .decompose import DEFAULT_METHOD, METHODS as DECOMPOSE_METHODS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -106,10 +106,10 @@ def methods_help() -> str:
 
 
 def cmd_decompose(args) -> int:
-    from .decompose import decompose, write_library_facts
-    from .library import default_library_path
+    from .decompose import decompose, library_role, write_library_facts
+    from .library import library_path
 
-    out = Path(args.out) if args.out else default_library_path(args.system)
+    out = Path(args.out) if args.out else library_path(args.system, library_role(args.method))
     # every check before the build, which takes seconds to minutes
     if out.is_dir():
         raise InputError(f"--out {out}: is a folder; give a .npz file name")
@@ -388,9 +388,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("decompose", "build a system's certified polytope library (and its facts file)", cmd_decompose)
     s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
-    s.add_argument("--method", default="paper", choices=list(DECOMPOSE_METHODS), help="decomposition")
+    s.add_argument("--method", default=DEFAULT_METHOD, choices=list(DECOMPOSE_METHODS), help="decomposition")
     s.add_argument("--seed", default=0, type=int, help="random seed (the build is deterministic given it)")
-    s.add_argument("--out", help="output .npz (default: results/libraries/system-K.npz)")
+    s.add_argument("--out", help=f"output .npz (default: the method's committed file: results/libraries/"
+                                 f"system-K.npz for {DEFAULT_METHOD}, system-K-continuous.npz for "
+                                 "continuous-band, else system-K-METHOD.npz)")
     s.add_argument("--force", action="store_true", help="replace an existing library file")
     s.add_argument("--workers", type=_positive_int("--workers"), default=None,
                    help="processes (default: all cores)")

@@ -49,6 +49,14 @@ from .lp import PolytopeLP, chebyshev_ball, remove_redundant
 from .systems import System, get_system
 
 METHODS = ("paper", "certified-band", "iris", "ellipsoid-band", "continuous-band")
+# the method of the default library (results/libraries/system-K.npz): the largest library proved inside W_d
+# at the samples with the fewest rows per polytope (README, "The libraries on the same queries")
+DEFAULT_METHOD = "ellipsoid-band"
+
+
+def library_role(method: str) -> str:
+    """The library role (file name, `library.library_path`) a method's build is committed under."""
+    return {DEFAULT_METHOD: "default", "continuous-band": "continuous"}.get(method, method)
 
 
 @dataclass(frozen=True)
@@ -217,7 +225,7 @@ def build_one(args) -> dict | None:
             "seed": seed, "seconds": time.perf_counter() - t0, **info}
 
 
-def decompose(system: System | int, method: str = "paper", seed: int = 0,
+def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
               settings: DecomposeSettings | None = None, workers: int | None = None,
               progress: bool | None = None) -> PolytopeLibrary:
     """Build the certified polytope library of a system (parallel over seeds)."""

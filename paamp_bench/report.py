@@ -113,7 +113,7 @@ def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.
     for role, facts in facts_by_role.items():
         for sid, f in facts.items():
             st = (f or {}).get("stats")
-            row = {"W #": sid, "library": role}
+            row = {"W #": sid, "library": role, "method": (st or {}).get("method", "")}
             row.update({c: (round(st[c], 4) if isinstance(st.get(c), float) else st.get(c)) for c in cols} if st
                        else {"m": "facts missing: run library-stats --save"})
             cov = (f or {}).get("coverage")
@@ -239,7 +239,7 @@ def table_decompositions(cells: pd.DataFrame) -> pd.DataFrame:
         f = facts[role].get(int(sid)) or {}
         st, cov, audit = f.get("stats", {}), f.get("coverage", {}), f.get("torque_audit", {})
         u = SYSTEMS[int(sid)].u_max
-        row = {"W #": int(sid), "library": role, "m": st.get("m", "facts missing"),
+        row = {"W #": int(sid), "library": role, "method": st.get("method", ""), "m": st.get("m", "facts missing"),
                "rows (median)": st.get("rows_median", ""),
                "coverage": _fmt(cov.get("coverage_of_W_d")), "near x0": _fmt(cov.get("coverage_near_x0")),
                "near xf": _fmt(cov.get("coverage_near_xf")),
@@ -367,11 +367,13 @@ SECTIONS = (
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
      "relax off)."),
     ("decompositions", "The libraries on the same queries",
-     "`default`: the IRIS-NP sphere variant (paper Sec. V-B), certified by band cuts; `certified-band`: built "
-     "certified from the linear torque bounds around each seed; `iris`: IRIS with maximum-volume inscribed "
-     "ellipsoids and exact separation in each sample's (q, qdd) plane, seeded where W_d is not yet covered "
-     "(`paamp_bench/iris.py`); `ellipsoid-band`: the same growth and seeds with at most four band rows per "
-     "sample, q-interval rows the exact oracle shows are not needed removed. Coverage is of the held-out reference sample; `proved` is the stored "
+     "`default` (method `ellipsoid-band`): IRIS's alternation of cut and maximum-volume inscribed ellipsoid "
+     "with the cut made of band rows, at most four per sample, q-interval rows the exact oracle shows are not "
+     "needed removed, seeded where W_d is not yet covered (`paamp_bench/iris.py`); `paper`: the IRIS-NP sphere "
+     "variant (paper Sec. V-B), certified by band cuts; `certified-band`: built certified from the linear torque "
+     "bounds around each seed; `iris`: IRIS with maximum-volume inscribed ellipsoids and exact separation in "
+     "each sample's (q, qdd) plane; `continuous` (method `continuous-band`): band rows at 41 times with the "
+     "margins that prove it for every t. Coverage is of the held-out reference sample; `proved` is the stored "
      "certificate at the samples, `all t` what it proves for every t in [0, T] (docs/formats.md, "
      "\"Between the certified times\"), `exact ... dense` the oracle's true max at 51 times per segment; "
      "the direct-search l is found on W_d without any library."),
@@ -557,7 +559,7 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
                       "each polytope at the d sample times (what the certificate proves <= u_max) and at evenly "
                       "spaced times in [0, T] (exact at those times, not proved between them).",
                       table_library_stats({role: library_facts(role) for role in roles}))
-    uncut = table_uncut(facts)
+    uncut = table_uncut(library_facts("paper"))
     if len(uncut):
         parts += _section("The paper's method as written: its polytopes before the band cut",
                           "The `paper` decomposition's IRIS polytopes from the same seeds and random streams, "

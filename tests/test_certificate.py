@@ -59,7 +59,7 @@ def test_polygon_torque_range_against_dense_evaluation(rng):
         assert u.min() >= lo - 1e-12 and lo >= u.min() - 1e-6
 
 
-ROLES = ("default", "certified-band", "iris", "ellipsoid-band", "continuous")
+ROLES = ("default", "paper", "certified-band", "iris", "continuous")
 
 
 @pytest.mark.parametrize("sid", [1, 5, 8])
@@ -77,8 +77,8 @@ def test_committed_certificates_bound_the_exact_oracle(sid, role, rng):
 
 @pytest.fixture(scope="module")
 def small():
-    """The first three polytopes of system 3's default library with their certificate."""
-    lib = load_library(library_path(3), 3)
+    """The first three polytopes of system 3's `paper` library with their certificate."""
+    lib = load_library(library_path(3, "paper"), 3)
     k = 3
     sub = PolytopeLibrary(lib.system, lib.A[:lib.row_start[k]], lib.b[:lib.row_start[k]], lib.row_start[:k + 1],
                           {})
@@ -314,10 +314,10 @@ def test_prune_rows_keeps_exactly_the_rows_the_torque_needs():
 
 
 @pytest.mark.parametrize("sid", sorted(SYSTEMS))
-def test_ellipsoid_band_library_is_sound_and_has_fewer_rows_than_certified_band(sid):
-    """The committed `ellipsoid-band` library: certified (checked on load), and its median rows per
-    polytope no more than `certified-band`'s (what it is for)."""
-    lib = load_library(library_path(sid, "ellipsoid-band"), sid)
+def test_default_ellipsoid_band_library_is_sound_and_has_fewer_rows_than_certified_band(sid):
+    """The committed default library (method `ellipsoid-band`): certified (checked on load), and its
+    median rows per polytope no more than `certified-band`'s (what it is for)."""
+    lib = load_library(library_path(sid), sid)
     cb = load_library(library_path(sid, "certified-band"), sid)
     assert lib.meta["method"] == "ellipsoid-band" and lib.m >= 20
     assert lib.proven_bounds.max() <= lib.system.u_max
@@ -382,7 +382,7 @@ def test_slice_lp_fallback_agrees_with_the_warm_solver():
     from paamp_bench.certify import SliceLP
     from paamp_bench.lp import PolytopeLP
 
-    lib = load_library(library_path(8, "ellipsoid-band"), 8)
+    lib = load_library(library_path(8), 8)
     A, b = lib.polytope(3)
     seg = lib.system.segment
     for k in (0, 5, 10):
@@ -400,7 +400,7 @@ def test_committed_ellipsoid_band_polytopes_rebuild_from_their_seeds():
 
     from paamp_bench.iris import BandSettings, band_region
 
-    lib = load_library(library_path(7, "ellipsoid-band"), 7)
+    lib = load_library(library_path(7), 7)
     settings = replace(BandSettings(**{k: tuple(v) if isinstance(v, list) else v
                                        for k, v in lib.meta["settings"].items() if k in BandSettings.__dataclass_fields__}),
                        start="certified-band")

@@ -27,7 +27,7 @@ def test_library_covers_x0_and_xf(libraries, sid):
 
 
 @pytest.mark.parametrize("sid", sorted(SYSTEMS))
-@pytest.mark.parametrize("role", ["default", "certified-band", "iris", "ellipsoid-band"])
+@pytest.mark.parametrize("role", ["default", "paper", "certified-band", "iris"])
 def test_soundness_by_sampling_inside_polytopes(libraries, sid, role):
     """At least 1e5 hit-and-run points inside the polytopes all respect |u(t_k)| <= u_max (sampling
     confirms what the certificate proves)."""
@@ -52,7 +52,9 @@ def test_soundness_by_sampling_inside_polytopes(libraries, sid, role):
 def test_chord_band_certificates_reverified(libraries, sid):
     """A second, independent proof for band polytopes: re-derive each chord-band bound from the polytope
     and its stored slopes (LPs), beside what the stored certificate proves on load (no LP)."""
-    lib = libraries[sid]
+    from paamp_bench.library import library_path
+
+    lib = load_library(library_path(sid, "certified-band"), sid)
     assert lib.proven_bounds is not None and np.array_equal(lib.proven_bounds, lib.certificates)
     for i in range(lib.m):
         Ai, bi = lib.polytope(i)
@@ -183,10 +185,12 @@ def test_library_stats_dataframe(libraries):
 
 
 def test_rebuild_is_deterministic():
-    """The one fresh build in the suite: system 8 rebuilt from seed 0 has the committed hash."""
+    """The one fresh build in the suite: system 8's `paper` library rebuilt from seed 0 has the committed
+    hash (the default `ellipsoid-band` library is rebuilt polytope by polytope in test_certificate)."""
     from paamp_bench.decompose import decompose
+    from paamp_bench.library import library_path
 
-    committed = load_library(default_library_path(8), 8)
+    committed = load_library(library_path(8, "paper"), 8)
     rebuilt = decompose(8, "paper", 0, progress=False)
     assert rebuilt.sha256 == committed.sha256
 
@@ -280,5 +284,5 @@ def test_uncut_paper_polytopes_are_unsound_and_sampling_agrees_with_the_oracle()
     assert a["polytopes"] == len(worst) >= 20 and a["unsound_polytopes"] == int(np.sum(worst > 1))
     assert a["unsound_polytopes"] >= 1 and vol.max() > 0
     assert np.all(worst[vol > 0] > 1.0)
-    stored = read_facts(library_path(3))["uncut_audit"]
+    stored = read_facts(library_path(3, "paper"))["uncut_audit"]
     assert stored["polytopes"] == a["polytopes"] and stored["worst_ratio"] == pytest.approx(a["worst_ratio"], abs=1e-5)

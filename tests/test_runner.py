@@ -294,4 +294,15 @@ def test_dask_executor_runs_the_same_cells(tmp_path, daemon):
             counts = run_grid(expand(grid), work, scheduler=cluster.scheduler_address, progress=False)
     assert counts["ran"] == 2
     got = sorted((r.key.system, r.result.status, r.result.k, r.result.l) for r in read_records(work))
-    assert got == [(3, "solved", 1, 4), (8, "solved", 3, 4)]
+    # the same answers as sts run here in-process on the same committed libraries
+    import numpy as np
+
+    from formulations import Problem, get_method
+    from paamp_bench.library import default_library_path, load_library
+
+    direct = []
+    for sid in (3, 8):
+        r = get_method("sts").run(Problem(load_library(default_library_path(sid), sid), [0, 0], [np.pi, 0],
+                                          options={"lmax": 9}))
+        direct.append((sid, r.status, r.k, r.l))
+    assert got == direct and all(s == "solved" for _, s, _, _ in direct)

@@ -60,7 +60,7 @@ def _admissible(lib, sequence, x0, xf) -> bool:
     return res.status == 0
 
 
-@pytest.mark.parametrize("sid,lmax", [(8, 300), (2, 9), (6, 300)])
+@pytest.mark.parametrize("sid,lmax", [(3, 9), (2, 9), (6, 300)])
 def test_first_admissible_candidate_is_returned(libraries, sid, lmax):
     """Every candidate before the k-th is inadmissible: regenerate sts's candidate stream (the same graph,
     costs and walk search, from the settings the run reports) and check each with an independent LP."""
