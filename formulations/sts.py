@@ -13,7 +13,15 @@ and reported as t_build.
 
 Options: lmax (9), lmin (1), kmax (2), prune (True: drop edges with volume
 below mu, as the paper does), max_segments (12), precondition (False: test
-each partial walk's forward reachable set from x0 before extending it).
+each partial walk's forward reachable set from x0 before extending it),
+learn (False: learn a nogood from every infeasible candidate, `conflicts.py`,
+and never generate or check a walk that contains one; the first admissible walk
+in cost order is the same with or without it, since only walks proved
+infeasible are skipped; off by default because its conflict LPs cost more than
+the candidates it saves on most queries here, README "What the tables say"),
+generalise (False: try each learned prefix or suffix without its boundary).
+k counts LP-checked candidates, as the paper's k does; `lps` counts every LP
+solved, the conflict LPs included.
 """
 
 from __future__ import annotations
@@ -25,9 +33,10 @@ from paamp_bench.errors import InputError
 from paamp_bench.graph import WalkSearch
 
 from .base import Formulation, Option, Problem, Stopwatch, register
+from .conflicts import ConflictLearning, Memo, Nogoods, PrunedWalkSearch
 
 @register
-class SequenceThenSolve(Formulation):
+class SequenceThenSolve(ConflictLearning, Formulation):
     name = "sts"
     description = "paper Algorithm 1: volume-heuristic k-shortest walks + fixed-sequence LP (highspy)"
     solver = "highs"
@@ -44,6 +53,10 @@ class SequenceThenSolve(Formulation):
         Option("volume_scale", "str", "root", "volume transform before the normal fit",
                choices=("raw", "root", "log")),
         Option("presolve", "str", "off", "HiGHS presolve for the sequence LP", choices=("on", "off")),
+        Option("learn", "bool", False, "learn nogoods from infeasible candidates (Farkas rays) and skip walks "
+                                      "that contain one"),
+        Option("generalise", "bool", False, "try each learned prefix or suffix without its boundary rows "
+                                            "(one LP; a nogood for every query if it holds)"),
     )
 
     def __init__(self) -> None:
@@ -90,19 +103,38 @@ class SequenceThenSolve(Formulation):
         if opts["precondition"]:
             def pre(prefix: list[int]) -> bool:
                 return lp.solve(prefix, x0, None)[0]
-        search = WalkSearch(succ, starts, goals, opts["lmin"], opts["max_segments"], precondition=pre)
+        nogoods = Nogoods() if opts["learn"] else None
+        if nogoods is None:
+            search = WalkSearch(succ, starts, goals, opts["lmin"], opts["max_segments"], precondition=pre)
+        else:
+            search = PrunedWalkSearch(succ, starts, goals, opts["lmin"], opts["max_segments"], precondition=pre,
+                                      nogoods=nogoods)
+            conflicts, memo = self.conflict_lp(builder), Memo()
+            conflict_lps0 = conflicts.lps
         t_init = init.ms
 
         clock = Stopwatch()
-        k = 0
+        k = skipped = 0
         status, walk, omegas, message = "not_found", [], None, ""
         limit = problem.max_candidates
         for walk_candidate, _cost in search:
+            if nogoods is not None and nogoods.blocks(walk_candidate, complete=True):
+                skipped += 1  # proved infeasible by a learned nogood: no LP
+                if clock.expired(problem.time_limit):
+                    status, message = "timeout", f"time limit {problem.time_limit:g} s reached after {k} candidates"
+                    break
+                continue
             k += 1
             ok, W = lp.solve(walk_candidate, x0, xf)
             if ok:
                 status, walk, omegas = "solved", walk_candidate, W
                 break
+            if nogoods is not None:
+                window = conflicts.conflict(walk_candidate, x0, xf, memo)
+                if window is not None:
+                    if opts["generalise"]:
+                        window = conflicts.generalise(walk_candidate, window, x0, xf)
+                    nogoods.add(walk_candidate, window)
             if limit is not None and k >= limit:
                 message = f"max_candidates = {limit} reached without an admissible sequence"
                 break
@@ -116,6 +148,14 @@ class SequenceThenSolve(Formulation):
         t_solve = clock.ms
         n_lps = lp.count - lp_count0
         stats = dict(search.stats, lps=n_lps, **{f"cost_{k_}": v for k_, v in fit.items()})
+        if nogoods is not None:
+            conflict_lps = conflicts.lps - conflict_lps0
+            n_lps += conflict_lps
+            stats.update(lps=n_lps, conflict_lps=conflict_lps, candidates_skipped=skipped,
+                         walks_pruned=search.stats.get("pruned", 0), nogoods=nogoods.count(),
+                         nogoods_middle=sum(len(v) for v in nogoods.middle.values()),
+                         nogoods_prefix=len(nogoods.prefix), nogoods_suffix=len(nogoods.suffix),
+                         nogood_length_max=max((len(q) for v in nogoods.middle.values() for q in v), default=0))
         res = self.base_result(problem, status, settings, k=k, t_solve_ms=t_solve, t_init_ms=t_init,
                                t_build_ms=t_build, lps=n_lps, message=message)
         res.model_size = {"edges_kept": fit["kept"], "edges_total": fit["total"], "starts": int(len(starts)),

@@ -46,6 +46,8 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             "", "**Minimum effort at the minimal horizon** (objective=effort)", "", _md(tables["effort"]), "",
             "**The Pyomo GDP references** (build apart; twin: the direct builder's model of the same form)", "",
             _md(tables["reference"]), "", "**Branch-and-bound rules**", "", _md(tables["bnb_rules"]), "",
+            "**Sequence-then-solve: what conflict learning earns** (k: LP-checked candidates; LPs: all, "
+            "conflict LPs included)", "", _md(tables["sts_learning"]), "",
             "**The libraries on the same queries**", "", _md(tables["decompositions"]), "",
             f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
             + ", ".join(f"[{k}]({plots}/trajectory-system-{k}.png)" for k in SYSTEMS)

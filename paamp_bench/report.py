@@ -283,6 +283,32 @@ def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def table_sts_learning(cells: pd.DataFrame) -> pd.DataFrame:
+    """sts with conflict learning (`learn`, and `generalise` beside it) against the same cell without it,
+    same library, query and l_max: LP-checked candidates k, every LP solved (conflict LPs included),
+    t_solve, nogoods learned, walks pruned at extension and complete candidates skipped."""
+    c = _default(cells)
+    sts = c[(c.method == "sts") & ~c.precondition]
+    learn = sts.options.map(lambda o: bool(o.get("learn")))
+    general = sts.options.map(lambda o: bool(o.get("generalise")))
+    rows = []
+    for _, on in sts[learn].sort_values(["system", "lmax", "variant_label"]).iterrows():
+        off = sts[(sts.system == on.system) & (sts.lmax == on.lmax) & ~learn]
+        if not len(off):
+            continue
+        off = off.iloc[0]
+        st = on.settings.get("search_stats", {}) if isinstance(on.settings, dict) else {}
+        rows.append({"W #": int(on.system), "l_max": _fmt(on.lmax, 0), "rules": "learn" + (",generalise" if general[on.name] else ""),
+                     "status": on.status, "same plan": "yes" if on.sequence == off.sequence else "no",
+                     "k off": _fmt(off.k, 0), "k on": _fmt(on.k, 0), "LPs off": _fmt(off.lps, 0),
+                     "LPs on": _fmt(on.lps, 0), "LPs off/on": _fmt(off.lps / on.lps, 2) if on.lps else "",
+                     "t_solve off (ms)": _time(off), "t_solve on (ms)": _time(on),
+                     "t off/on": _fmt(off.t_eff_ms / on.t_eff_ms, 2) if on.t_eff_ms else "",
+                     "nogoods": st.get("nogoods", ""), "middle": st.get("nogoods_middle", ""),
+                     "walks pruned": st.get("walks_pruned", ""), "candidates skipped": st.get("candidates_skipped", "")})
+    return pd.DataFrame(rows)
+
+
 def table_support_rows(cells: pd.DataFrame) -> pd.DataFrame:
     """Big-M with its aggregated support rows (default) beside the textbook big-M, same backend."""
     c = _default(cells)
@@ -337,6 +363,7 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "formulations": summary, "formulations_detail": detail, "horizons": table_horizons(cells),
             "support_rows": table_support_rows(cells), "reference": table_reference(cells),
             "effort": table_effort(cells), "bnb_rules": table_bnb_rules(cells),
+            "sts_learning": table_sts_learning(cells),
             "decompositions": table_decompositions(cells)}
 
 
@@ -363,6 +390,12 @@ SECTIONS = (
      "objective=effort: min sum |c_{k+1} - c_k| (an upper bound on the integral of |qdd|), solved after the "
      "horizon sweep's feasibility solves; t_solve includes both. The last columns are the same method's "
      "feasibility run."),
+    ("sts_learning", "Sequence-then-solve: what conflict learning earns",
+     "`learn`: a nogood from each infeasible candidate (its shortest infeasible prefix from x0, else suffix to "
+     "xf, each proved by its own LP's Farkas ray with a margin of 1e-4; `formulations/conflicts.py`), and no walk "
+     "containing one is generated or checked; `generalise`: each also tried without its boundary rows (a nogood "
+     "for every query). k counts LP-checked candidates as the paper's k does; `LPs` counts every LP solved, the "
+     "conflict LPs included. `same plan`: the first admissible walk is the same, as it must be."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
      "relax off)."),

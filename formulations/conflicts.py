@@ -1,0 +1,224 @@
+"""Conflict learning: nogoods from infeasible fixed-sequence LPs (eq. (7) with pi fixed).
+
+The LP of a walk pi = (p_0, ..., p_{l-1}) has, in order (`FormulationBuilder.sequence_lp`), the two
+x0 rows (state of segment 0 at t = 0), two continuity rows per junction s | s+1, the two xf rows
+(segment l-1 at t = T) and then each segment's polytope rows; the columns are the segments' omegas
+with the domain box as bounds. When it is infeasible, HiGHS (presolve off) returns a dual ray y. By
+Farkas' lemma y proves infeasibility when, with d = A^T y,
+
+    L(d) = sum_j min(d_j lo_j, d_j hi_j)  >  U(y) = sum_i max(y_i row_lo_i, y_i row_hi_i),
+
+since every feasible x has L(d) <= d^T x = y^T A x <= U(y). The certificate's *window* is the span of
+the segments its nonzero rows touch. A window that touches neither boundary row is infeasible
+wherever its polytope sequence occurs in any walk on the same library (a segment's rows and the
+continuity rows are the same at every position): a query-independent nogood. One that uses the x0
+rows is an infeasible prefix for this x0, one that uses the xf rows an infeasible suffix for this xf.
+
+Each nogood is proved by its own LP and accepted only if its Farkas margin (L - U) / (|y|_1 + |d|_1)
+is at least MARGIN, a thousand times HiGHS's feasibility tolerance (1e-7): an LP feasible within
+that tolerance on every row and bound has (L - U) <= 1e-7 (|y|_1 + |d|_1), so nothing infeasible
+only at tolerance level becomes a nogood.
+
+Which windows: the support of HiGHS's ray on the whole walk's LP spans the whole walk on most
+candidates (it is a certificate, not a minimal one), and shrinking such a window a segment at a time
+costs about five LPs per candidate (measured on system 2, l_max 9: 463 LPs for 73 candidates against
+204 without learning). On the same query 110 of the first 150 candidates have an infeasible prefix
+of two or three polytopes and the other 40 an infeasible suffix of two to four, and 61 pairs of
+first polytopes cover them all, so `ConflictLP.conflict` scans prefixes from x0 and then suffixes to
+xf, shortest first, and remembers the ones found feasible (`Memo`): the shortest infeasible one
+is the nogood. A window shrunk from its ends is still one window; a deletion in the middle would
+leave two.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import highspy
+import numpy as np
+
+from paamp_bench.graph import WalkSearch
+from paamp_bench.lp import new_highs, pass_arrays
+
+MARGIN = 1e-4  # relative Farkas margin a nogood needs (1e3 x HiGHS's primal feasibility tolerance)
+
+
+@dataclass(frozen=True)
+class Window:
+    """Segments first..last of a walk, with or without the walk's x0 and xf rows."""
+
+    first: int
+    last: int
+    x0: bool
+    xf: bool
+
+
+def farkas_margin(model, y: np.ndarray) -> float:
+    """The relative Farkas margin (L - U) / (|y|_1 + |d|_1) of the dual ray y for the LP `model`
+    (rows row_lo <= A x <= row_hi, bounds col_lo <= x <= col_hi), taking the sign of y that proves
+    most; multipliers of the wrong sign on a one-sided row are set to zero first. -inf if neither
+    sign proves anything."""
+    best = -np.inf
+    for sign in (1.0, -1.0):
+        ys = sign * np.asarray(y, dtype=float)
+        ys = np.where(np.isinf(model.row_lo) & (ys < 0), 0.0, ys)
+        ys = np.where(np.isinf(model.row_hi) & (ys > 0), 0.0, ys)
+        d = model.A.T @ ys
+        upper = np.zeros_like(ys)
+        pos, neg = ys > 0, ys < 0
+        upper[pos], upper[neg] = ys[pos] * model.row_hi[pos], ys[neg] * model.row_lo[neg]
+        lower = np.minimum(d * model.col_lo, d * model.col_hi)
+        scale = np.abs(ys).sum() + np.abs(d).sum()
+        if scale > 0 and np.all(np.isfinite(upper)) and np.all(np.isfinite(lower)):
+            best = max(best, float((lower.sum() - upper.sum()) / scale))
+    return best
+
+
+class ConflictLP:
+    """Proves windows of a walk infeasible: one presolve-off Highs object, reused (the dual ray needs
+    presolve off). `lps` counts the LPs it solved."""
+
+    def __init__(self, builder) -> None:
+        self.builder = builder
+        self.rows = np.diff(builder.library.row_start)
+        self.h = new_highs()
+        self.h.setOptionValue("presolve", "off")
+        self.lps = 0
+
+    def model(self, walk, window: Window, x0, xf):
+        """The sequence LP of walk[first..last], its x0 (xf) rows free unless the window keeps them."""
+        part = list(walk[window.first:window.last + 1])
+        m = self.builder.sequence_lp(part, x0, xf if window.xf else None)
+        if not window.x0:  # free the x0 rows: the window starts mid-walk
+            m.row_lo[:2], m.row_hi[:2] = -np.inf, np.inf
+        return m
+
+    def ray(self, model) -> np.ndarray | None:
+        """Solve `model`; its dual ray if HiGHS proves it infeasible, else None."""
+        pass_arrays(self.h, model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi)
+        self.h.run()
+        self.lps += 1
+        if self.h.getModelStatus() != highspy.HighsModelStatus.kInfeasible:
+            return None
+        _, has_ray, y = self.h.getDualRay()
+        return np.asarray(y, dtype=float) if has_ray else None
+
+    def proved(self, walk, window: Window, x0, xf) -> np.ndarray | None:
+        """The window's dual ray if its own LP is infeasible with Farkas margin >= MARGIN, else None."""
+        model = self.model(walk, window, x0, xf)
+        y = self.ray(model)
+        return y if y is not None and farkas_margin(model, y) >= MARGIN else None
+
+    def conflict(self, walk, x0, xf, memo: "Memo") -> Window | None:
+        """The shortest infeasible prefix of an inadmissible walk (its LP with x0 and without xf), else
+        its shortest infeasible suffix (with xf, without x0), each proved by its own LP's Farkas ray;
+        None if neither exists (the conflict needs both ends: the walk alone, which no generator asks
+        again). Prefixes and suffixes proved feasible before, in `memo`, are not solved again; a
+        single polytope is feasible from x0 (to xf) by the graph's boundary edges, so the scan starts
+        at two."""
+        walk = [int(p) for p in walk]
+        l = len(walk)
+        for j in range(1, l):
+            key = tuple(walk[:j + 1])
+            if key not in memo.prefix_ok:
+                if self.proved(walk, Window(0, j, True, False), x0, xf) is not None:
+                    return Window(0, j, True, False)
+                memo.prefix_ok.add(key)  # feasible (or not proved: then simply not learned)
+        for i in range(l - 2, -1, -1):
+            key = tuple(walk[i:])
+            if key not in memo.suffix_ok:
+                if self.proved(walk, Window(i, l - 1, False, True), x0, xf) is not None:
+                    return Window(i, l - 1, False, True)
+                memo.suffix_ok.add(key)
+        return None
+
+    def generalise(self, walk, w: Window, x0, xf) -> Window:
+        """A prefix or suffix window without its boundary rows, if that LP is still proved infeasible (a
+        query-independent nogood, one LP); else w."""
+        free = Window(w.first, w.last, False, False)
+        return free if (w.x0 or w.xf) and self.proved(walk, free, x0, xf) is not None else w
+
+
+@dataclass
+class Memo:
+    """Prefixes from this x0 and suffixes to this xf whose LPs were found feasible (one query)."""
+
+    prefix_ok: set = field(default_factory=set)
+    suffix_ok: set = field(default_factory=set)
+
+
+@dataclass
+class Nogoods:
+    """Learned nogoods: polytope sequences no admissible walk contains (`middle`, query-independent),
+    starts no walk from this x0 has (`prefix`) and ends no walk to this xf has (`suffix`)."""
+
+    middle: dict = field(default_factory=dict)   # last polytope -> set of tuples ending in it
+    prefix: set = field(default_factory=set)
+    suffix: set = field(default_factory=set)
+    version: int = 0
+
+    def add(self, walk, w: Window) -> tuple[str, tuple[int, ...]] | None:
+        """Learn window w of walk; None (nothing learned) if it needs both x0 and xf: it then says only
+        that this very walk is inadmissible, which no generator asks again."""
+        if w.x0 and w.xf:
+            return None
+        seq = tuple(int(p) for p in walk[w.first:w.last + 1])
+        kind = "prefix" if w.x0 else "suffix" if w.xf else "middle"
+        if kind == "middle":
+            self.middle.setdefault(seq[-1], set()).add(seq)
+        else:
+            getattr(self, kind).add(seq)
+        self.version += 1
+        return kind, seq
+
+    def count(self) -> int:
+        return sum(len(v) for v in self.middle.values()) + len(self.prefix) + len(self.suffix)
+
+    def ends_at(self, walk, end: int) -> bool:
+        """Whether a middle nogood ends at position `end` of walk, or a prefix nogood is walk[:end+1]."""
+        if tuple(walk[:end + 1]) in self.prefix:
+            return True
+        for seq in self.middle.get(walk[end], ()):
+            k = len(seq)
+            if k <= end + 1 and tuple(walk[end + 1 - k:end + 1]) == seq:
+                return True
+        return False
+
+    def blocks(self, walk, complete: bool) -> bool:
+        """Whether a walk contains a nogood (a suffix nogood only if the walk is complete)."""
+        walk = [int(p) for p in walk]
+        if any(self.ends_at(walk, e) for e in range(len(walk))):
+            return True
+        return complete and any(tuple(walk[-len(s):]) == s for s in self.suffix if len(s) <= len(walk))
+
+
+@dataclass
+class PrunedWalkSearch(WalkSearch):
+    """`WalkSearch` that never extends a partial walk into a learned nogood (pruning at extension time:
+    a walk whose newest polytope completes a middle or prefix nogood is not pushed). Walks pushed before
+    a nogood was learned are checked in full when extended; complete walks are checked by the caller
+    (`Nogoods.blocks(walk, complete=True)`), where suffix nogoods apply."""
+
+    nogoods: Nogoods = field(default_factory=Nogoods)
+    _version: list = field(default_factory=list)  # the nogoods' version when each node was pushed
+
+    def _push(self, g: float, v: int, length: int, parent: int, complete: bool = False) -> None:
+        if not complete and self.nogoods.version:
+            walk = (self.walk(parent) if parent >= 0 else []) + [int(v)]
+            fresh = parent >= 0 and self._version[parent] == self.nogoods.version
+            if self.nogoods.ends_at(walk, len(walk) - 1) if fresh else self.nogoods.blocks(walk, False):
+                self.stats["pruned"] = self.stats.get("pruned", 0) + 1
+                return
+        super()._push(g, v, length, parent, complete)
+        self._version.append(self.nogoods.version)
+
+
+class ConflictLearning:
+    """What a formulation needs to learn from its infeasible sequence LPs (sts; a formulation that mixes
+    this in has this module in its code identity): one `ConflictLP` per compiled library, reused."""
+
+    def conflict_lp(self, builder) -> ConflictLP:
+        cache = self.__dict__.setdefault("_conflict_lps", {})
+        if cache.get(id(builder)) is None or cache[id(builder)].builder is not builder:
+            cache[id(builder)] = ConflictLP(builder)
+        return cache[id(builder)]
