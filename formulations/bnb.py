@@ -25,14 +25,25 @@ Structure the general solvers cannot see, each switchable:
   (needs `graph`).
 - `prefix`: prune when the prefix alone is inadmissible, i.e. its forward
   reachable set from x0 is empty (one small LP, the sequence LP without xf).
-All three are sound: each removes only prefixes that no feasible plan of
-length l extends (see tests/test_bnb.py for a case that an unsound rule would cut).
+- `backward` (meeting in the middle, R = 1 by default): B_r(j), the states
+  from which r segments starting in S_j reach xf, kept as an outer polygon
+  (support values in 16 directions of the (q, qd) plane, one LP each, computed
+  lazily per query: `BackwardHull`). A prefix r <= R segments short of l is
+  pruned when its end state cannot lie in the outer polygon of the union of
+  its children's B_r: its sequence LP without xf plus 16 rows, one LP that also
+  does the `prefix` test's work. Measured on the default libraries of systems
+  3, 4, 7, 8: R = 1 cuts t_solve 1.1-3.3x (leaf LPs 7171 -> 754 on system 3);
+  R = 2 prunes little more (on system 3, 1861 nodes against 2054) for 60 % more LPs.
+All four are sound: each removes only prefixes that no feasible plan of
+length l extends (tests/test_formulations.py: a case that an unsound rule would cut,
+and the `backward` rule's polygons against exact projections).
 
 Leaves (k = l) are decided by the exact sequence LP, which also returns the omegas.
-Options: graph, distance, prefix (True), relax (False: measured on systems 3, 4,
+Options: graph, distance, prefix (True), backward (1), relax (False: measured on systems 3, 4,
 7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about 100-400 ms
 against about 0.5 ms for a prefix LP, so it is 40-140x slower overall),
-max_horizon (12).
+max_horizon (12). Prefix LP results are kept across the horizons of one solve
+(a prefix's forward reachability does not depend on l).
 """
 
 from __future__ import annotations
@@ -42,10 +53,11 @@ from dataclasses import dataclass
 
 import highspy
 import numpy as np
+import scipy.sparse as sp
 
 from paamp_bench.builder import FormulationBuilder, SequenceLP
 from paamp_bench.errors import InputError
-from paamp_bench.lp import new_highs, pass_arrays
+from paamp_bench.lp import PolytopeLP, new_highs, pass_arrays
 
 from .base import Formulation, Option, Problem, Stopwatch, register
 
@@ -126,6 +138,76 @@ class HullRelaxation:
         return x[self.model.z_cols]
 
 
+class BackwardHull:
+    """The `backward` rule (module docstring): outer polygons of the backward reachable sets, by support
+    functions in DIRECTIONS (16 unit vectors of the (q, qd) plane), computed lazily and kept for the solve.
+
+    B_1(j) = H_0 {omega in S_j : H_T omega = xf} for a goal polytope j; B_r(j) = H_0 {omega in S_j :
+    H_T omega in P_{r-1}(j)}, where P_{r-1}(j) = {x : d . x <= max_i h_{r-1,i}(d)} over the successors i
+    of j that can still reach a goal in r - 2 further segments. h_{r,j}(d) = max d . x over B_r(j) is one LP
+    per direction; -inf marks an empty set. Each P is a superset of the exact union of the B_{r-1}(i)
+    (the support function of a union's hull is the max of the supports), so every B_r(j) here contains
+    the exact one, and a prefix whose end state misses P_r(children) has no completion: pruning is sound."""
+
+    DIRECTIONS = np.array([[np.cos(a), np.sin(a)] for a in np.linspace(0, 2 * np.pi, 16, endpoint=False)])
+
+    def __init__(self, builder: FormulationBuilder, sg: "SearchGraph", xf, stats: dict):
+        self.builder, self.sg, self.stats = builder, sg, stats
+        self.xf = np.asarray(xf, float)
+        seg = builder.library.system.segment
+        self.C0, self.CT = self.DIRECTIONS @ seg.H0, self.DIRECTIONS @ seg.HT
+        self.memo: dict[tuple[int, int], np.ndarray] = {}
+        self.h = new_highs()
+        self.h.setOptionValue("presolve", "off")
+
+    def support(self, r: int, j: int) -> np.ndarray:
+        """h_{r,j} in DIRECTIONS (all -inf if B_r(j) is empty)."""
+        key = (r, j)
+        if key not in self.memo:
+            sg, seg = self.sg, self.builder.library.system.segment
+            A, b = self.builder.library.polytope(j)
+            empty = np.full(len(self.DIRECTIONS), -np.inf)
+            if r == 1:
+                extra = (np.vstack([seg.HT, -seg.HT]), np.concatenate([self.xf + 1e-9, -self.xf + 1e-9])) \
+                    if sg.goals[j] else None
+            else:
+                nxt = np.flatnonzero(sg.adj[j] & (sg.dist <= r - 2))
+                c = self.union(r - 1, nxt)
+                extra = None if c is None else (self.CT, c + 1e-9)
+            if extra is None:
+                self.memo[key] = empty
+            else:
+                lp = PolytopeLP(np.vstack([A, extra[0]]), np.concatenate([b, extra[1]]))
+                h = lp.support(self.C0)
+                self.stats["backward_lps"] += len(h)
+                self.memo[key] = h if np.all(np.isfinite(h)) else empty
+        return self.memo[key]
+
+    def union(self, r: int, polytopes: np.ndarray) -> np.ndarray | None:
+        """max_i h_{r,i} over the polytopes (the outer polygon of their union), None if all are empty."""
+        if not len(polytopes):
+            return None
+        c = np.max([self.support(r, int(i)) for i in polytopes], axis=0)
+        return None if np.all(c == -np.inf) else c
+
+    def may_complete(self, prefix: list[int], children: np.ndarray, r: int, x0) -> bool:
+        """Whether the prefix (feasible from x0) can end in P_r(children) (one LP); False proves that no
+        completion by r more segments through the children exists."""
+        c = self.union(r, children)
+        if c is None:
+            return False
+        model = self.builder.sequence_lp(prefix, x0, None)
+        n, k = self.builder.n, len(prefix)
+        T = np.zeros((len(c), k * n))
+        T[:, (k - 1) * n:] = self.CT
+        A = sp.vstack([model.A, sp.csr_matrix(T)]).tocsr()
+        pass_arrays(self.h, model.c, A, np.concatenate([model.row_lo, np.full(len(c), -np.inf)]),
+                    np.concatenate([model.row_hi, c + 1e-7]), model.col_lo, model.col_hi)
+        self.h.run()
+        self.stats["backward_node_lps"] += 1
+        return self.h.getModelStatus() != highspy.HighsModelStatus.kInfeasible
+
+
 @register
 class BranchAndBound(Formulation):
     name = "bnb"
@@ -135,6 +217,9 @@ class BranchAndBound(Formulation):
         Option("graph", "bool", True, "children of pi_k are its mode-graph successors; ends in the boundary sets"),
         Option("distance", "bool", True, "prune when k + graph distance to a goal polytope > l (needs graph)"),
         Option("prefix", "bool", True, "prune a prefix whose forward reachable set from x0 is empty (one LP)"),
+        Option("backward", "int", 1, "prune a prefix r <= backward segments short whose end state misses the "
+                                        "outer polygon of the states that reach xf in r segments (0: off; needs "
+                                        "graph)", minimum=0),
         Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
         Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1),
     )
@@ -144,6 +229,9 @@ class BranchAndBound(Formulation):
         if opts["distance"] and not opts["graph"]:
             raise InputError("bnb option distance=true needs graph=true (distances are measured in the mode "
                              "graph): set distance=false too")
+        if opts["backward"] > 0 and not opts["graph"]:
+            raise InputError("bnb option backward > 0 needs graph=true (backward sets follow the mode graph's "
+                             "edges to its goal polytopes): set backward=0 too")
 
     def solve(self, problem: Problem):
         opts = self.resolve_options(problem.options)
@@ -157,10 +245,12 @@ class BranchAndBound(Formulation):
 
         seq_lp = SequenceLP(builder)
         stats = {"nodes": 0, "relaxation_lps": 0, "prefix_lps": 0, "leaf_lps": 0, "pruned_distance": 0,
-                 "pruned_prefix": 0, "pruned_relaxation": 0}
+                 "pruned_prefix": 0, "pruned_relaxation": 0, "backward_lps": 0, "backward_node_lps": 0,
+                 "pruned_backward": 0}
         deadline = time.perf_counter() + problem.time_limit
-        per_horizon = []
         clock = Stopwatch()
+        backward = BackwardHull(builder, sg, problem.xf, stats) if opts["backward"] > 0 else None
+        per_horizon = []
         status, message, solution = "infeasible", "", None
         for l in range(1, opts["max_horizon"] + 1):
             hc = Stopwatch()
@@ -171,7 +261,7 @@ class BranchAndBound(Formulation):
                 relax = HullRelaxation(builder, l, problem.x0, problem.xf)
                 t_build += bc.ms
             try:
-                solution = self._search(l, sg, opts, relax, seq_lp, problem, deadline, stats)
+                solution = self._search(l, sg, opts, relax, seq_lp, problem, deadline, stats, backward)
             except _Timeout:
                 per_horizon.append({"l": l, "status": "timeout", "t_solve_ms": hc.ms,
                                     "nodes": stats["nodes"] - nodes_before})
@@ -187,9 +277,11 @@ class BranchAndBound(Formulation):
         else:
             message = f"every tree for l <= {opts['max_horizon']} exhausted: proved infeasible on this library"
         t_solve = clock.ms
-        lps = stats["relaxation_lps"] + stats["prefix_lps"] + stats["leaf_lps"]
+        lps = stats["relaxation_lps"] + stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_lps"] \
+            + stats["backward_node_lps"]
         res = self.base_result(problem, status, settings, t_solve_ms=t_solve, t_build_ms=t_build,
                                nodes=stats["nodes"], lps=lps, message=message, per_horizon=per_horizon)
+        stats.pop("_prefix_ok", None)
         res.settings["search_stats"] = stats
         if solution is not None:
             seq, W = solution
@@ -223,9 +315,10 @@ class BranchAndBound(Formulation):
         return allowed
 
     def _search(self, l: int, sg: "SearchGraph", opts: dict, relax, seq_lp, problem: Problem, deadline: float,
-                stats: dict):
+                stats: dict, backward: "BackwardHull | None" = None):
         """Depth-first over prefixes of length <= l; the first feasible leaf's (sequence, omegas), or None."""
         x0, xf, dist = problem.x0, problem.xf, sg.dist
+        prefix_ok = stats.setdefault("_prefix_ok", {})  # shared by the horizons of one solve
         stack: list[list[int]] = [[]]
         while stack:
             if time.perf_counter() >= deadline:
@@ -242,14 +335,21 @@ class BranchAndBound(Formulation):
             if k > 0 and opts["distance"] and k - 1 + dist[prefix[-1]] > l - 1:
                 stats["pruned_distance"] += 1
                 continue
-            if k > 0 and opts["prefix"]:
-                stats["prefix_lps"] += 1
-                if not seq_lp.solve(prefix, x0, None)[0]:
+            near_end = backward is not None and l - k <= opts["backward"]
+            if k > 0 and opts["prefix"] and not near_end:  # the backward LP below implies the prefix LP
+                key = tuple(prefix)
+                if key not in prefix_ok:  # a prefix's forward reachability does not depend on l
+                    stats["prefix_lps"] += 1
+                    prefix_ok[key] = seq_lp.solve(prefix, x0, None)[0]
+                if not prefix_ok[key]:
                     stats["pruned_prefix"] += 1
                     continue
             allowed = self._allowed(l, prefix, sg, opts)
             children = np.flatnonzero(allowed[k])
             if len(children) == 0:
+                continue
+            if near_end and k > 0 and not backward.may_complete(prefix, children, l - k, x0):
+                stats["pruned_backward"] += 1
                 continue
             if relax is not None:
                 stats["relaxation_lps"] += 1

@@ -60,9 +60,57 @@ def test_bnb_rules_are_each_sound():
     for graph in (True, False):
         for prefix in (True, False):
             for relax in (True, False):
-                opts = {"graph": graph, "prefix": prefix, "relax": relax, "distance": graph}
-                r = get_method("bnb").run(problem(handbuilt.loop_needed, options=opts))
-                assert r.status == "solved" and r.l == 4, opts
+                for backward in ((0, 1, 3) if graph else (0,)):
+                    opts = {"graph": graph, "prefix": prefix, "relax": relax, "distance": graph, "backward": backward}
+                    r = get_method("bnb").run(problem(handbuilt.loop_needed, options=opts))
+                    assert r.status == "solved" and r.l == 4, opts
+
+
+@pytest.mark.parametrize("sid", [3, 8])
+def test_bnb_backward_sets_are_outer_and_prune_only_dead_prefixes(libraries, sid):
+    """The `backward` rule's polygons contain the exact backward reachable sets (B_1(j) by exact projection:
+    every vertex within each support value, which some vertex attains), bnb proves the same minimal l with
+    it off, at one step and at three, and every prefix it prunes one segment short has no feasible leaf
+    (each child's sequence LP with xf, solved apart)."""
+    from formulations.bnb import BackwardHull, SearchGraph
+    from paamp_bench.builder import FormulationBuilder, SequenceLP
+    from paamp_bench.graph import project_polygon
+
+    lib = libraries[sid]
+    x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
+    p = Problem(lib, x0, xf)
+    sg = SearchGraph.of(p, True)
+    builder = FormulationBuilder(lib)
+    stats = {"backward_lps": 0, "backward_node_lps": 0}
+    bh = BackwardHull(builder, sg, xf, stats)
+    seg = lib.system.segment
+    for j in np.flatnonzero(sg.goals)[:6]:
+        A, b = lib.polytope(int(j))
+        V = project_polygon(np.vstack([A, seg.HT, -seg.HT]), np.concatenate([b, xf + 1e-9, -xf + 1e-9]), seg.H0)
+        h = bh.support(1, int(j))
+        assert np.all(V @ bh.DIRECTIONS.T <= h + 1e-6)
+        np.testing.assert_allclose((V @ bh.DIRECTIONS.T).max(axis=0), h, atol=1e-6)
+    ls = {bw: get_method("bnb").run(Problem(lib, x0, xf, time_limit=120, options={"backward": bw})).l
+          for bw in (0, 1, 3)}
+    assert len(set(ls.values())) == 1 and ls[0] is not None
+    # prefixes of length l* - 1 (for the horizon l*) that the rule prunes have no feasible leaf
+    l = ls[0]
+    lp = SequenceLP(builder)
+    pruned, kept, stack = 0, 0, [[int(s)] for s in np.flatnonzero(sg.starts)]
+    while stack and pruned < 5:
+        prefix = stack.pop()
+        if not lp.solve(prefix, x0, None)[0]:
+            continue
+        if len(prefix) < l - 1:
+            stack += [prefix + [int(j)] for j in np.flatnonzero(sg.adj[prefix[-1]] & (sg.dist <= l - 1 - len(prefix)))]
+            continue
+        children = np.flatnonzero(sg.adj[prefix[-1]] & sg.goals)
+        if bh.may_complete(prefix, children, 1, x0):
+            kept += 1
+        else:
+            pruned += 1
+            assert not any(lp.solve(prefix + [int(j)], x0, xf)[0] for j in children)
+    assert pruned == 5
 
 
 @pytest.mark.parametrize("sid", [3, 8])
