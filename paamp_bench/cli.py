@@ -247,6 +247,21 @@ def cmd_direct(args) -> int:
     return 0
 
 
+def cmd_queries(args) -> int:
+    from .queries import build_query_set, load_query_set, write_query_set
+
+    for sid in args.systems or sorted(SYSTEMS):
+        if args.check:
+            qs = load_query_set(sid)
+            print(f"system {sid}: {len(qs)} queries, every planted plan admissible on W_d")
+            continue
+        path = write_query_set(sid, args.seed) if not args.dry_run else None
+        data = build_query_set(sid, args.seed) if args.dry_run else None
+        n = len(data["queries"]) if data else len(load_query_set(sid))
+        print(f"system {sid}: {n} queries" + (f" -> {path}" if path else " (not written)"))
+    return 0
+
+
 def cmd_export(args) -> int:
     from .export import export_instance
 
@@ -447,6 +462,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torque limit as a fraction of u_max (ignored with --save, which stores 1 and 0.9)")
     s.add_argument("--save", action="store_true",
                    help="store the result for 1.0 and 0.9 u_max in results/reference/ (the report reads it)")
+
+    s = command("queries", "write (or check) each system's committed query set: the swing-up, planted queries "
+                           "with a known plan on W_d, random pairs", cmd_queries)
+    s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")],
+                   help="systems, comma-separated (default: all eight)")
+    s.add_argument("--seed", default=0, type=int, help="random seed (the set is deterministic given it)")
+    s.add_argument("--check", action="store_true", help="load the committed sets and re-check every planted plan")
+    s.add_argument("--dry-run", action="store_true", help="build the sets but write nothing")
 
     s = command("export", "write the exact model a method solves (MPS or LP) with a JSON manifest", cmd_export)
     s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")

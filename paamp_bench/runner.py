@@ -78,8 +78,30 @@ def _positive(name: str, value, kind=float):
     return kind(value)
 
 
-def _queries(entry: dict) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+QUERY_SET_FIELDS = {"kinds", "first"}
+
+
+def _query_set(spec: dict, sid: int) -> list[dict]:
+    """A grid entry's {"kinds": [...], "first": N}: the system's committed query set (`queries.py`),
+    those kinds (swing-up, planted, random; default all), the first N of them (default all)."""
+    from .queries import load_query_set
+
+    unknown = set(spec) - QUERY_SET_FIELDS
+    if unknown:
+        raise InputError(f"grid query set {spec!r}: unknown field(s) {sorted(unknown)}; allowed: kinds, first")
+    kinds = spec.get("kinds", ["swing-up", "planted", "random"])
+    if not isinstance(kinds, list) or not set(kinds) <= {"swing-up", "planted", "random"}:
+        raise InputError(f"grid query set {spec!r}: kinds is a list of swing-up, planted, random")
+    first = spec.get("first")
+    if first is not None:
+        first = _positive("query set first", first, int)
+    return [q for q in load_query_set(sid) if q["kind"] in kinds][:first]
+
+
+def _queries(entry: dict, sid: int) -> list[tuple[tuple[float, float], tuple[float, float]]]:
     queries = entry.get("queries", [{"x0": list(X0_DEFAULT), "xf": list(XF_DEFAULT)}])
+    if isinstance(queries, dict):
+        queries = _query_set(queries, sid)
     out = []
     for q in queries:
         try:
@@ -118,10 +140,11 @@ def expand(grid: dict, systems: list[int] | None = None, methods: list[str] | No
         warm = int(_per_method(grid.get("warmup", {}), method, 0))
         role = entry.get("library", "default")
         chosen = [s for s in entry.get("systems", sorted(SYSTEMS)) if not systems or s in systems]
-        for sid, (x0, xf), r in itertools.product(chosen, _queries(entry), range(reps)):
+        for sid in chosen:
             if sid not in SYSTEMS:
                 raise InputError(f"grid names unknown system {sid!r}")
-            cells.append(Cell(CellKey(int(sid), method, options, x0, xf, float(limit), role), r, warm))
+            for (x0, xf), r in itertools.product(_queries(entry, sid), range(reps)):
+                cells.append(Cell(CellKey(int(sid), method, options, x0, xf, float(limit), role), r, warm))
     return cells
 
 
