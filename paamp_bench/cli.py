@@ -289,8 +289,23 @@ def cmd_run_all(args) -> int:
     if not args.no_report:
         from .report import write_report
 
+        from .records import ROOT
+
+        if location.resolve() == (ROOT / "results" / "records").resolve():
+            _write_goal_sets(location)
         print(f"report written to {write_report(location)}")
     return 0
+
+
+def _write_goal_sets(location: Path) -> None:
+    """The swing-up plans' goal sets (`reachable.py`), stored for the report from the current records."""
+    from .library import default_library_path, load_library
+    from .reachable import write_goal_sets
+    from .records import Results
+
+    frame = Results.load(location).current().frame
+    paths = write_goal_sets(frame, lambda sid: load_library(default_library_path(sid), sid))
+    print(f"goal sets of {len(paths)} swing-up plans written to results/reference/")
 
 
 def cmd_report(args) -> int:

@@ -233,10 +233,10 @@ def clean_json(obj):
 
 # ---- code identity ----------------------------------------------------------------------------
 # Modules that cannot change a number: presentation, the command line, grid handling and claims, the
-# regression check, this module (containers and tables) and atomic writes, the library builders (a library enters by its content hash) and the query sets (a query enters a cell's key by value). What a cell runs and how it is timed is in harness.py, which is part of the core.
+# regression check, this module (containers and tables) and atomic writes, the library builders (a library enters by its content hash) the query sets (a query enters a cell's key by value) and the goal sets (facts drawn from records). What a cell runs and how it is timed is in harness.py, which is part of the core.
 NOT_CODE = {"report.py", "readme.py", "cli.py", "progress.py", "__main__.py", "leases.py", "runner.py", "regress.py",
             "records.py", "fsutil.py", "decompose.py", "certify.py", "coverage.py", "direct.py",
-            "export.py", "iris.py", "queries.py"}
+            "export.py", "iris.py", "queries.py", "reachable.py"}
 
 
 def core_files() -> list[str]:

@@ -20,6 +20,7 @@ from .coverage import read_direct
 from .errors import InputError
 from .fsutil import atomic_write
 from .library import library_path, read_facts
+from .reachable import read_goal_set
 from .records import ROOT, STATUS_MEANING, Results, summarise
 from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
 
@@ -485,6 +486,10 @@ def plot_phase(cells: pd.DataFrame, facts: dict[int, dict | None], out_dir: Path
             ax.add_patch(MplPolygon(poly, closed=True, fc=(0.2, 0.4, 0.9, 0.06), ec=(0.2, 0.4, 0.9, 0.3), lw=0.5))
         for poly in f["Xf"]:
             ax.add_patch(MplPolygon(poly, closed=True, fc=(0.9, 0.4, 0.2, 0.04), ec=(0.9, 0.4, 0.2, 0.25), lw=0.5))
+        goal = read_goal_set(s.id)
+        if goal and np.allclose(np.asarray(goal["x0"]), X0_DEFAULT):  # the stored plan's reachable goals
+            ax.add_patch(MplPolygon(goal["polygon"], closed=True, fc=(0.1, 0.7, 0.2, 0.25), ec=(0.1, 0.5, 0.1, 0.9),
+                                    lw=1.0, label=f"goals the plan's sequence reaches ({len(goal['sequence'])} segments)"))
         t = np.linspace(0, s.T, 60)
         for w in W:
             x = s.segment.state(w, t)
@@ -494,7 +499,8 @@ def plot_phase(cells: pd.DataFrame, facts: dict[int, dict | None], out_dir: Path
         ax.plot(*XF_DEFAULT, "*", c="r", ms=11, label="xf")
         ax.set_xlabel("q (rad)")
         ax.set_ylabel("qd (rad/s)")
-        ax.set_title(f"System {s.id}: X_0 (blue), X_f (orange) of {len(f['X0'])} polytopes; plan", fontsize=10)
+        ax.set_title(f"System {s.id}: X_0 (blue), X_f (orange) of {len(f['X0'])} polytopes; plan; "
+                     "its goal set (green)", fontsize=9)
         ax.autoscale_view()
         ax.legend(loc="lower right", fontsize=8)
         paths.append(_save(fig, out_dir / f"phase-system-{s.id}.png"))
