@@ -46,6 +46,8 @@ def cell_table(frame: pd.DataFrame) -> pd.DataFrame:
         lambda v: ",".join(f"{k}={v[k]}" for k in sorted(v)) if v else "default")
     cells["lmax"] = cells["options"].map(lambda o: o.get("lmax"))
     cells["precondition"] = cells["options"].map(lambda o: bool(o.get("precondition", False)))
+    # sts with conflict learning is an ablation, not the paper's configuration (its own table)
+    cells["learn"] = cells["options"].map(lambda o: bool(o.get("learn", False) or o.get("generalise", False)))
     cells["solved"] = (cells["status"] == "solved").fillna(False).to_numpy(dtype=bool)
     cells["per_horizon_ms"] = cells["per_horizon"].map(
         lambda hs: " ".join(f"{h.get('t_solve_ms', 0.0):.1f}" for h in hs) if isinstance(hs, list) else "")
@@ -141,7 +143,7 @@ def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.
 
 def table_ii(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
-    sts = c[(c.method == "sts") & ~c.precondition & c.lmax.isin([9.0, 300.0])]
+    sts = c[(c.method == "sts") & ~c.precondition & ~c.learn & c.lmax.isin([9.0, 300.0])]
     rows = []
     for _, r in sts.sort_values(["system", "lmax"]).iterrows():
         p = PAPER_TABLE_II.get((int(r.system), int(r.lmax)), (np.nan, np.nan, np.nan))
@@ -155,7 +157,7 @@ def table_ii(cells: pd.DataFrame) -> pd.DataFrame:
 
 def table_iii(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
-    sts = c[(c.method == "sts") & ~c.precondition & c.lmax.isin([1.0, 9.0]) & c.system.isin([1, 3, 5])]
+    sts = c[(c.method == "sts") & ~c.precondition & ~c.learn & c.lmax.isin([1.0, 9.0]) & c.system.isin([1, 3, 5])]
     rows = []
     for _, r in sts.sort_values(["system", "lmax"]).iterrows():
         p = PAPER_TABLE_III.get((int(r.system), int(r.lmax)), (np.nan, np.nan))
@@ -167,7 +169,7 @@ def table_iii(cells: pd.DataFrame) -> pd.DataFrame:
 
 def table_precondition(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
-    sts = c[(c.method == "sts") & c.lmax.isin([9.0, 300.0])]
+    sts = c[(c.method == "sts") & ~c.learn & c.lmax.isin([9.0, 300.0])]
     rows = []
     for (sid, lmax), grp in sts.groupby(["system", "lmax"]):
         row = {"W #": int(sid), "l_max": int(lmax)}
