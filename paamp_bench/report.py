@@ -401,7 +401,7 @@ SECTIONS = (
      "conflict LPs included. `same plan`: the first admissible walk is the same, as it must be."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
-     "relax off)."),
+     "backward 1; relax off)."),
     ("decompositions", "The libraries on the same queries",
      "`default` (method `ellipsoid-band`): IRIS's alternation of cut and maximum-volume inscribed ellipsoid "
      "with the cut made of band rows, at most four per sample, q-interval rows the exact oracle shows are not "
