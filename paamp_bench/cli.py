@@ -255,10 +255,9 @@ def cmd_queries(args) -> int:
             qs = load_query_set(sid)
             print(f"system {sid}: {len(qs)} queries, every planted plan admissible on W_d")
             continue
-        path = write_query_set(sid, args.seed) if not args.dry_run else None
-        data = build_query_set(sid, args.seed) if args.dry_run else None
-        n = len(data["queries"]) if data else len(load_query_set(sid))
-        print(f"system {sid}: {n} queries" + (f" -> {path}" if path else " (not written)"))
+        data = build_query_set(sid, args.seed)  # built once, written unless --dry-run
+        path = None if args.dry_run else write_query_set(sid, args.seed, data=data)
+        print(f"system {sid}: {len(data['queries'])} queries" + (f" -> {path}" if path else " (not written)"))
     return 0
 
 

@@ -162,10 +162,11 @@ def build_query_set(system: System | int, seed: int = 0, settings: QuerySettings
             "settings": dict(settings.__dict__), "queries": queries}
 
 
-def write_query_set(system_id: int, seed: int = 0, out: Path | None = None) -> Path:
+def write_query_set(system_id: int, seed: int = 0, out: Path | None = None, data: dict | None = None) -> Path:
+    """Write the set (`data` if already built by `build_query_set`) to `out` (default: the committed file)."""
     out = Path(out) if out else query_path(system_id)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(out, json.dumps(build_query_set(system_id, seed), indent=1) + "\n")
+    atomic_write(out, json.dumps(data or build_query_set(system_id, seed), indent=1) + "\n")
     return out
 
 
