@@ -18,8 +18,24 @@ Method `paper`, our exact reading of the IRIS-NP variant:
    tangent to the sphere through p_b: a = (p_b - seed)/|p_b - seed|,
    a . omega <= a . p_b (IRIS's separating plane with the ellipsoid held at a
    ball). Then r <- 1.25 r and repeat from 2, until r exceeds the box diagonal.
-4. Remove redundant rows; certify (chord-band bound, `certify`).
-   An uncertified polytope is cut by the band rows of its own q intervals
+3b. With ellipsoids (`metric="ellipsoid"`, the default; `"ball"` stops after 3):
+   E = {d + B v : |v| <= 1}, the maximum-volume inscribed ellipsoid of P
+   (`iris.mvie`, Clarabel); P rebuilt from the box by steps 2-3 on the
+   surfaces of s E, s = 1, 1.25, ... (as IRIS rebuilds its polytope from each
+   new ellipsoid), each plane tangent to E's level set through p_b,
+   a = M (p_b - d), M = (B B^T)^-1, the ray from d where d is feasible (else
+   from the seed); repeated while the MVIE's volume grows by 2 % or more (at
+   most 6 rounds). P is then the paper's polytope as written: sampling misses
+   violations, so it is not sound (`uncut_audit`).
+4. Remove redundant rows; certify (chord-band bound, `certify`). With
+   ellipsoids, the exact oracle first: while `certify.fast_torque_range` finds
+   max |u(t_k)| over P above u_max (1 - 1e-5), for every such sample and sign
+   its witness w, bisect from the MVIE's centre toward w to the last point with
+   |u| <= 0.5 u_max at every sample (the cut margin: cutting at |u| = u_max
+   converges too slowly, measured: 1.04 u_max after 20 rounds on a system-8
+   polytope) and cut there, tangent to the ellipsoid's level set; at most 20
+   rounds. Where that does not converge (the fallback, and the only step of the
+   ball variant) the polytope is cut by the band rows of its own q intervals
    (certified by construction); the cut is iterated `refine` times, each time
    with the intervals of the previous cut, keeping the largest Chebyshev ball.
    A polytope whose ball radius falls below 1e-4 is dropped.
@@ -73,6 +89,13 @@ class DecomposeSettings:
     refine: int = 3
     min_radius: float = 1e-4
     band_widths: tuple[float, ...] = (0.15, 0.3, 0.6, 1.2)
+    # method `paper` with ellipsoids (steps 3b and 4 of the module docstring); margins are fractions of u_max
+    metric: str = "ellipsoid"
+    ellipsoid_rounds: int = 6
+    volume_tol: float = 0.02
+    oracle_cuts: int = 20
+    oracle_margin: float = 1e-5
+    cut_margin: float = 0.5
 
 
 def box_rows(system: System) -> tuple[np.ndarray, np.ndarray]:
@@ -95,55 +118,139 @@ def seed_omegas(system: System, settings: DecomposeSettings) -> tuple[np.ndarray
     return seeds[ok], states[ok]
 
 
-def _first_violation(system: System, seed: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Last feasible point on the segment seed -> p before its first torque violation."""
+def _first_violation(system: System, seed: np.ndarray, p: np.ndarray, tol: float = 0.0) -> np.ndarray:
+    """Last feasible point (|u(t_k)| <= u_max + tol) on the segment seed -> p before its first violation."""
     ts = np.linspace(0.0, 1.0, 33)[1:]
     pts = seed + ts[:, None] * (p - seed)
-    bad = ~system.feasible(pts)
+    bad = ~system.feasible(pts, tol)
     j = int(np.argmax(bad))
     lo, hi = (ts[j - 1] if j > 0 else 0.0), ts[j]
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        if system.feasible(seed + mid * (p - seed)):
+        if system.feasible(seed + mid * (p - seed), tol):
             lo = mid
         else:
             hi = mid
     return seed + lo * (p - seed)
 
 
-def iris_sphere(system: System, seed: np.ndarray, rng: np.random.Generator,
-                settings: DecomposeSettings) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Steps 1-3 of the `paper` method: separating planes from an expanding sphere."""
-    A, b = box_rows(system)
-    rows_A, rows_b = [A], [b]
+def _tangent_row(centre: np.ndarray, shape_inv: np.ndarray | None, pb: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """The half-space tangent at pb to the level set through pb of the ellipsoid {(x-c)^T M (x-c) <= 1}
+    (M = shape_inv; a ball if None): a . x <= a . pb with a = M (pb - c) / |M (pb - c)| (IRIS's
+    separating plane); None if pb is the centre."""
+    a = pb - centre if shape_inv is None else shape_inv @ (pb - centre)
+    norm = np.linalg.norm(a)
+    if norm < 1e-12:
+        return None
+    a /= norm
+    return a, float(a @ pb)
+
+
+def _expand(system: System, centre: np.ndarray, B: np.ndarray | None, rows_A: list, rows_b: list,
+            rng: np.random.Generator, settings: DecomposeSettings, origin: np.ndarray) -> int:
+    """Steps 2-3 on the ball of radius r0 at the centre (B None) or on the ellipsoid E = {centre + B v :
+    |v| <= 1}: counter-examples on the surfaces of s E, s growing by `growth` per round (from r0 for the
+    ball, from 1 for E) until no sample is left inside P or s E outgrows the box; each counter-example
+    still inside P becomes the plane tangent to E's level set at the last feasible point of the ray from
+    `origin`. Appends the planes to rows_A, rows_b; returns the number of surfaces sampled."""
     n = system.n
-    r = settings.r0
-    r_max = float(np.linalg.norm(system.box_upper - system.box_lower))
     k = settings.samples_per_dim * n
+    diagonal = float(np.linalg.norm(system.box_upper - system.box_lower))
+    if B is None:
+        shape_inv, s, s_max = None, settings.r0, diagonal
+    else:
+        shape_inv, s = np.linalg.inv(B @ B.T), 1.0
+        s_max = diagonal / float(np.linalg.eigvalsh(B @ B.T)[0]) ** 0.5
     rounds = 0
-    while r <= r_max:
+    while s <= s_max:
         rounds += 1
         u = rng.standard_normal((k, n))
-        pts = seed + r * u / np.linalg.norm(u, axis=1, keepdims=True)
+        pts = (centre + s * u / np.linalg.norm(u, axis=1, keepdims=True) if B is None
+               else centre + s * (u / np.linalg.norm(u, axis=1, keepdims=True)) @ B.T)
         Acur, bcur = np.vstack(rows_A), np.concatenate(rows_b)
         inside = np.all(pts @ Acur.T <= bcur, axis=1)
         if not inside.any():
             break
-        bad = pts[inside & ~system.feasible(pts)]
-        for p in bad:
+        for p in pts[inside & ~system.feasible(pts)]:
             Acur, bcur = np.vstack(rows_A), np.concatenate(rows_b)
             if np.any(Acur @ p > bcur):
                 continue  # already separated by a plane added this round
-            pb = _first_violation(system, seed, p)
-            a = pb - seed
-            norm = np.linalg.norm(a)
-            if norm < 1e-12:
-                continue
-            a /= norm
-            rows_A.append(a[None, :])
-            rows_b.append(np.array([a @ pb]))
-        r *= settings.growth
-    return np.vstack(rows_A), np.concatenate(rows_b), {"rounds": rounds, "final_radius": r}
+            row = _tangent_row(centre, shape_inv, _first_violation(system, origin, p))
+            if row is not None:
+                rows_A.append(row[0][None, :])
+                rows_b.append(np.array([row[1]]))
+        s *= settings.growth
+    return rounds
+
+
+def iris_sphere(system: System, seed: np.ndarray, rng: np.random.Generator,
+                settings: DecomposeSettings) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Steps 1-3 (and 3b with ellipsoids) of the `paper` method: separating planes from an expanding sphere
+    at the seed; then, if settings.metric is "ellipsoid", rounds of the same expansion on the polytope's
+    maximum-volume inscribed ellipsoid (`iris.mvie`) until its volume grows by less than volume_tol."""
+    A, b = box_rows(system)
+    rows_A, rows_b = [A], [b]
+    rounds = _expand(system, seed, None, rows_A, rows_b, rng, settings, seed)
+    info = {"rounds": rounds, "ellipsoid_rounds": 0}
+    if settings.metric != "ellipsoid":
+        return np.vstack(rows_A), np.concatenate(rows_b), info
+    from .iris import mvie
+
+    log_det = -np.inf
+    for _ in range(settings.ellipsoid_rounds):
+        A, b = remove_redundant(np.vstack(rows_A), np.concatenate(rows_b))
+        found = mvie(A, b)
+        if found is None:
+            break
+        centre, B = found
+        new = float(np.linalg.slogdet(B)[1])
+        if new - log_det < np.log1p(settings.volume_tol):
+            break
+        log_det = new
+        # bisect toward the ellipsoid's centre where it is feasible (IRIS-NP), else toward the seed;
+        # IRIS rebuilds the polytope from the box with each new ellipsoid (P_{j+1} from E_j alone), so
+        # that it can grow along the ellipsoid's long axes, which the ball's planes had cut short
+        origin = centre if system.feasible(centre[None, :])[0] else seed
+        rows_A, rows_b = list(box_rows(system)[0:1]), list(box_rows(system)[1:2])
+        info["rounds"] += _expand(system, centre, B, rows_A, rows_b, rng, settings, origin)
+        info["ellipsoid_rounds"] += 1
+    return np.vstack(rows_A), np.concatenate(rows_b), info
+
+
+def oracle_cuts(system: System, A: np.ndarray, b: np.ndarray, centre: np.ndarray, B: np.ndarray,
+                settings: DecomposeSettings) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """Step 4 with the exact oracle: while `certify.fast_torque_range` finds max |u(t_k)| over P above
+    u_max (1 - oracle_margin) at some samples, take for each such sample and sign its witness w
+    (`certify.worst_point`), bisect from the ellipsoid's centre toward w to the last point with
+    |u| <= u_max (1 - oracle_margin) at every sample, and cut there, tangent to the ellipsoid's level set;
+    at most oracle_cuts rounds. Returns (A, b, rounds, proved): proved means the oracle's last answer is
+    within the margin (the stored certificate proves it again)."""
+    from .certify import fast_torque_range, worst_point
+
+    limit = system.u_max * (1.0 - settings.oracle_margin)
+    shape_inv = np.linalg.inv(B @ B.T)
+    if not system.feasible(centre[None, :], limit - system.u_max)[0]:
+        return A, b, 0, False
+    for rounds in range(settings.oracle_cuts + 1):
+        tr = fast_torque_range(system, A, b)[0]
+        over = [(k, up) for k in range(len(tr.times)) for up, v in ((True, tr.u_hi[k]), (False, -tr.u_lo[k]))
+                if v > limit]
+        if not over:
+            return A, b, rounds, True
+        if rounds == settings.oracle_cuts:
+            break
+        new_A, new_b = [A], [b]
+        for k, up in over:
+            w = worst_point(system, A, b, float(tr.times[k]), float(tr.theta_hi[k] if up else tr.theta_lo[k]), up)
+            row = None if w is None else _tangent_row(
+                centre, shape_inv, _first_violation(system, centre, w, -settings.cut_margin * system.u_max))
+            if row is not None:
+                new_A.append(row[0][None, :])
+                new_b.append(np.array([row[1]]))
+        if len(new_A) == 1:
+            break
+        A, b = remove_redundant(np.vstack(new_A), np.concatenate(new_b))
+    return A, b, rounds, False
 
 
 def refine_certified(system: System, base_A: np.ndarray, base_b: np.ndarray,
@@ -184,8 +291,49 @@ def finish_polytope(system: System, A: np.ndarray, b: np.ndarray, settings: Deco
     return A, b, centre, radius, cert, slopes
 
 
+def _oracle_finish(system: System, A: np.ndarray, b: np.ndarray, settings: DecomposeSettings, info: dict):
+    """Step 4 with ellipsoids: the oracle's cuts from the polytope's maximum-volume inscribed ellipsoid
+    (`oracle_cuts`); the finished polytope, or None where they do not converge (the band cut follows)."""
+    from .certify import fast_torque_range
+    from .iris import mvie
+
+    found = mvie(A, b)
+    if found is None:
+        return None
+    A, b, info["oracle_cuts"], proved = oracle_cuts(system, A, b, *found, settings)
+    if not proved:
+        return None
+    A, b = remove_redundant(A, b)
+    centre, radius = chebyshev_ball(A, b)
+    if centre is None or not np.isfinite(radius) or radius < settings.min_radius:
+        return None
+    # the oracle's bound; `certify.library_certificate` then derives the stored, checkable certificate
+    return A, b, centre, radius, fast_torque_range(system, A, b)[0].worst, None
+
+
+UNCUT_AUDIT_POINTS = 2000
+
+
+def audit_uncut(system: System, A: np.ndarray, b: np.ndarray, seed_value: int, index: int,
+                points: int = UNCUT_AUDIT_POINTS) -> tuple[float, float] | None:
+    """One uncut `paper` polytope audited: the exact oracle's max |u| at the samples over u_max
+    (`certify.fast_torque_range`) and the fraction of `points` hit-and-run points (stream
+    [seed, index, 1]) where |u(t_k)| > u_max at some sample; None if it is degenerate."""
+    from .certify import fast_torque_range
+    from .library import sample_polytope
+
+    centre, radius = chebyshev_ball(A, b)
+    if centre is None or radius < DecomposeSettings.min_radius:
+        return None
+    worst = fast_torque_range(system, A, b)[0].worst / system.u_max
+    pts = sample_polytope(A, b, points, np.random.default_rng([seed_value, index, 1]), centre)
+    return float(worst), float(np.mean(system.segment.max_abs_torque(pts) > system.u_max))
+
+
 def build_one(args) -> dict | None:
-    """Build (and certify) the polytope of one seed; runs in a worker process."""
+    """Build (and certify) the polytope of one seed; runs in a worker process. For `paper` the result
+    also holds the audit of the polytope before step 4 (`audit_uncut`), and a seed whose polytope is
+    dropped returns only that (`dropped`)."""
     system_id, method, seed_value, index, seed, settings = args
     system = get_system(system_id)
     rng = np.random.default_rng([seed_value, index])
@@ -195,8 +343,11 @@ def build_one(args) -> dict | None:
     if method == "paper":
         A, b, info = iris_sphere(system, seed, rng, settings)
         A, b = remove_redundant(A, b)
+        info["uncut"] = audit_uncut(system, A, b, seed_value, index)
         done = finish_polytope(system, A, b, settings)
         info["cut"] = False
+        if done is None and settings.metric == "ellipsoid":
+            done = _oracle_finish(system, A, b, settings, info)
         if done is None:
             best = refine_certified(system, A, b, A, b, settings)
             info["cut"] = True
@@ -218,7 +369,7 @@ def build_one(args) -> dict | None:
     else:
         raise InputError(f"unknown decomposition method {method!r}: choose from {METHODS}")
     if done is None:
-        return None
+        return {"index": index, "dropped": True, "uncut": info["uncut"]} if "uncut" in info else None
     A, b, centre, radius, cert, slopes = done
     return {"index": index, "A": A, "b": b, "centre": centre, "radius": radius, "certificate": cert,
             "slopes": slopes,
@@ -239,6 +390,8 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
     if method in ("iris", "ellipsoid-band", "continuous-band"):
         return _decompose_iris(system, method, int(seed), workers or min(2, os.cpu_count() or 1), progress)
     settings = settings or DecomposeSettings()
+    if method == "paper" and settings.metric == "ellipsoid":
+        _require_conic(method)
     t0 = time.perf_counter()
     seeds, states = seed_omegas(system, settings)
     jobs = [(system.id, method, int(seed), i, s, settings) for i, s in enumerate(seeds)]
@@ -250,7 +403,8 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
             results = list(progress_bar(it, total=len(jobs), desc=f"decompose system {system.id}", enable=progress))
     else:
         results = [build_one(j) for j in progress_bar(jobs, desc=f"decompose system {system.id}", enable=progress)]
-    kept = [r for r in results if r is not None]
+    kept = [r for r in results if r is not None and not r.get("dropped")]
+    uncut = [(r["index"], *r["uncut"]) for r in results if r is not None and r.get("uncut") is not None]
     if not kept:
         raise RuntimeError(f"decomposition of system {system.id} produced no certified polytope")
     A = np.vstack([r["A"] for r in kept])
@@ -264,17 +418,21 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
         "seeds_tried": len(jobs),
         "seeds_dropped": len(jobs) - len(kept),
         "cut_polytopes": int(sum(bool(r.get("cut")) for r in kept)),
+        "oracle_cut_polytopes": int(sum(r.get("oracle_cuts") is not None and not r.get("cut") for r in kept)),
+        "oracle_cuts_median": float(np.median([r["oracle_cuts"] for r in kept if "oracle_cuts" in r] or [0])),
         "build_seconds": round(build_seconds, 3),
         "workers": workers,
         "seed_states": states[[r["index"] for r in kept]].tolist(),
     }
+    if uncut:
+        meta["uncut_audit"] = _uncut_summary(uncut, UNCUT_AUDIT_POINTS)
     return PolytopeLibrary(
         system, A, b, row_start, meta,
         seeds=np.array([r["seed"] for r in kept]),
         centres=np.array([r["centre"] for r in kept]),
         radii=np.array([r["radius"] for r in kept]),
         certificates=np.array([r["certificate"] for r in kept]),
-        band_slopes=np.array([r["slopes"] for r in kept]),
+        band_slopes=(None if any(r["slopes"] is None for r in kept) else np.array([r["slopes"] for r in kept])),
     )
 
 
@@ -285,18 +443,22 @@ CONTINUOUS_BAND_SEEDING = {"max_polytopes": 60, "free_fall_first": "grow", "pool
 CONTINUOUS_BAND_TIMES = 41
 
 
-def _decompose_iris(system: System, method: str, seed: int, workers: int, progress: bool | None) -> PolytopeLibrary:
-    """Methods `iris`, `ellipsoid-band` and `continuous-band` (`paamp_bench.iris`): ellipsoid IRIS with
-    exact separation; ellipsoid-grown band polytopes pruned by the exact oracle; the same band polytopes
-    at 41 times with the margins that prove them for all t. All with coverage-driven seeds."""
-    from .iris import BandSettings, IrisSettings, SeedingSettings, iris_library
-
+def _require_conic(method: str) -> None:
     try:
         import clarabel  # noqa: F401
         import cvxpy  # noqa: F401
     except ImportError:
         raise InputError(f"method {method} needs cvxpy and Clarabel for its ellipsoids: "
                          "pip install 'paamp-bench[build]'") from None
+
+
+def _decompose_iris(system: System, method: str, seed: int, workers: int, progress: bool | None) -> PolytopeLibrary:
+    """Methods `iris`, `ellipsoid-band` and `continuous-band` (`paamp_bench.iris`): ellipsoid IRIS with
+    exact separation; ellipsoid-grown band polytopes pruned by the exact oracle; the same band polytopes
+    at 41 times with the margins that prove them for all t. All with coverage-driven seeds."""
+    from .iris import BandSettings, IrisSettings, SeedingSettings, iris_library
+
+    _require_conic(method)
     if method == "iris":
         settings, seeding = IrisSettings(), SeedingSettings()
     elif method == "ellipsoid-band":
@@ -331,34 +493,30 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
         certificates=np.array([r["polygon_worst"] for r in regions]))
 
 
-def uncut_audit(system: System, seed: int = 0, settings: DecomposeSettings | None = None,
-                points: int = 2000) -> dict:
-    """What the paper's method as written would give: the `paper` polytopes before the band cut
-    (steps 1-3 of the module docstring, the same seeds and random streams as `build_one`), each
-    audited by the exact oracle (max |u| at the samples, `certify.fast_torque_range`) and by `points`
-    hit-and-run points (the fraction of its volume where the torque limit fails at a sample)."""
-    from .certify import fast_torque_range
-    from .library import sample_polytope
-
-    settings = settings or DecomposeSettings()
-    seeds, _ = seed_omegas(system, settings)
-    worst, violating = [], []
-    for i, sd in enumerate(seeds):
-        rng = np.random.default_rng([seed, i])
-        A, b, _ = iris_sphere(system, sd, rng, settings)
-        A, b = remove_redundant(A, b)
-        centre, radius = chebyshev_ball(A, b)
-        if centre is None or radius < settings.min_radius:
-            continue
-        worst.append(fast_torque_range(system, A, b)[0].worst / system.u_max)
-        pts = sample_polytope(A, b, points, np.random.default_rng([seed, i, 1]), centre)
-        violating.append(float(np.mean(system.segment.max_abs_torque(pts) > system.u_max)))
-    worst, violating = np.array(worst), np.array(violating)
+def _uncut_summary(rows: list[tuple[int, float, float]], points: int) -> dict:
+    """The `uncut_audit` facts from (seed index, worst ratio, violating fraction) per uncut polytope."""
+    index, worst, violating = (np.array(c) for c in zip(*rows))
     return {"polytopes": int(len(worst)), "unsound_polytopes": int(np.sum(worst > 1.0)),
             "worst_ratio_max": float(worst.max()), "worst_ratio_median": float(np.median(worst)),
             "violating_volume_mean": float(violating.mean()), "violating_volume_max": float(violating.max()),
-            "points_per_polytope": int(points),
+            "points_per_polytope": int(points), "seed_index": index.astype(int).tolist(),
             "worst_ratio": np.round(worst, 6).tolist(), "violating_volume": np.round(violating, 6).tolist()}
+
+
+def uncut_audit(system: System, seed: int = 0, settings: DecomposeSettings | None = None,
+                points: int = UNCUT_AUDIT_POINTS, indices=None) -> dict:
+    """What the paper's method as written would give: the `paper` polytopes before step 4 (the oracle's
+    cuts or the band cut; the same seeds and random streams as `build_one`, which stores the same audit
+    in the library's meta), each audited by `audit_uncut`; `indices`: only those seeds."""
+    settings = settings or DecomposeSettings()
+    seeds, _ = seed_omegas(system, settings)
+    rows = []
+    for i in (range(len(seeds)) if indices is None else indices):
+        A, b, _ = iris_sphere(system, seeds[i], np.random.default_rng([seed, i]), settings)
+        found = audit_uncut(system, *remove_redundant(A, b), seed, i, points)
+        if found is not None:
+            rows.append((i, *found))
+    return _uncut_summary(rows, points)
 
 
 def _continuous_facts(library: PolytopeLibrary) -> dict:
@@ -400,7 +558,8 @@ def write_library_facts(library: PolytopeLibrary, samples: int = 100_000, audit:
         facts["torque_audit"] = old["torque_audit"]  # the same library: its audit still holds
     keep = not audit and old and "continuous_bound" in old
     facts["continuous_bound"] = old["continuous_bound"] if keep else _continuous_facts(library)
-    if library.meta.get("method") == "paper":  # the same seeds, before the band cut
+    if library.meta.get("method") == "paper":  # the same seeds, before step 4: from the build, else redone
         kept = not audit and old and "uncut_audit" in old
-        facts["uncut_audit"] = old["uncut_audit"] if kept else uncut_audit(library.system, int(library.meta["seed"]))
+        facts["uncut_audit"] = (library.meta["uncut_audit"] if "uncut_audit" in library.meta else
+                                old["uncut_audit"] if kept else uncut_audit(library.system, int(library.meta["seed"])))
     return write_facts(library, facts)

@@ -602,9 +602,10 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
                       table_library_stats({role: library_facts(role) for role in roles}))
     uncut = table_uncut(library_facts("paper"))
     if len(uncut):
-        parts += _section("The paper's method as written: its polytopes before the band cut",
-                          "The `paper` decomposition's IRIS polytopes from the same seeds and random streams, "
-                          "before the band cut that makes them sound (`decompose.uncut_audit`): `unsound` have "
+        parts += _section("The paper's method as written: its polytopes before they are made sound",
+                          "The `paper` decomposition's IRIS-NP polytopes (with ellipsoids), audited as the build "
+                          "left them before step 4, the exact oracle's cuts (or the band cut where those do not "
+                          "converge) that make them sound (`decompose.audit_uncut`): `unsound` have "
                           "a sample time where the exact oracle's max |u| exceeds u_max; `violating volume` is "
                           "the fraction of hit-and-run points inside a polytope where |u(t_k)| > u_max at some "
                           "sample (mean and max over polytopes). What a library built by the paper's method "

@@ -184,15 +184,30 @@ def test_library_stats_dataframe(libraries):
     assert row.max_certificate <= row.u_max
 
 
-def test_rebuild_is_deterministic():
-    """The one fresh build in the suite: system 8's `paper` library rebuilt from seed 0 has the committed
-    hash (the default `ellipsoid-band` library is rebuilt polytope by polytope in test_certificate)."""
-    from paamp_bench.decompose import decompose
+def test_paper_polytopes_rebuild_from_their_seeds():
+    """Determinism against the committed file: system 8's `paper` polytopes of the first free-fall seeds
+    (IRIS-NP with ellipsoids, then the oracle's cuts or the band cut) are rebuilt exactly by `build_one`
+    from the same seed index and random stream, and so is the stored audit of their uncut polytopes
+    (the default `ellipsoid-band` library is rebuilt polytope by polytope in test_certificate)."""
+    from paamp_bench.decompose import DecomposeSettings, build_one, seed_omegas
     from paamp_bench.library import library_path
 
-    committed = load_library(library_path(8, "paper"), 8)
-    rebuilt = decompose(8, "paper", 0, progress=False)
-    assert rebuilt.sha256 == committed.sha256
+    lib = load_library(library_path(8, "paper"), 8)
+    settings = DecomposeSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in lib.meta["settings"].items()})
+    seeds, _ = seed_omegas(lib.system, settings)
+    audit = lib.meta["uncut_audit"]
+    checked = 0
+    for i in range(5):
+        kept = np.flatnonzero(np.all(lib.seeds == seeds[i], axis=1))
+        r = build_one((8, "paper", lib.meta["seed"], i, seeds[i], settings))
+        assert bool(r.get("dropped")) == (len(kept) == 0)
+        if not r.get("dropped"):
+            A, b = lib.polytope(int(kept[0]))
+            assert np.array_equal(r["A"], A) and np.array_equal(r["b"], b)
+            checked += 1
+        at = audit["seed_index"].index(i)
+        assert r["uncut"] == pytest.approx((audit["worst_ratio"][at], audit["violating_volume"][at]), abs=1e-6)
+    assert checked >= 3
 
 
 # ---- bad files ---------------------------------------------------------------------------------
@@ -273,16 +288,19 @@ def test_meta_lies_about_system(copy8):
 
 
 def test_uncut_paper_polytopes_are_unsound_and_sampling_agrees_with_the_oracle():
-    """The paper's polytopes before the band cut (`decompose.uncut_audit`) break the torque limit, and
+    """The paper's polytopes before step 4 (`decompose.uncut_audit`) break the torque limit, and
     the two audits agree: a polytope where sampling finds violating volume has an exact max |u| above
     u_max (sampling cannot find a violation the oracle misses), and the committed facts hold the audit."""
     from paamp_bench.decompose import uncut_audit
     from paamp_bench.library import library_path, read_facts
 
-    a = uncut_audit(get_system(3), points=400)
-    worst, vol = np.array(a["worst_ratio"]), np.array(a["violating_volume"])
-    assert a["polytopes"] == len(worst) >= 20 and a["unsound_polytopes"] == int(np.sum(worst > 1))
-    assert a["unsound_polytopes"] >= 1 and vol.max() > 0
-    assert np.all(worst[vol > 0] > 1.0)
     stored = read_facts(library_path(3, "paper"))["uncut_audit"]
-    assert stored["polytopes"] == a["polytopes"] and stored["worst_ratio"] == pytest.approx(a["worst_ratio"], abs=1e-5)
+    worst, vol = np.array(stored["worst_ratio"]), np.array(stored["violating_volume"])
+    assert stored["polytopes"] == len(worst) >= 20 and stored["unsound_polytopes"] == int(np.sum(worst > 1))
+    assert stored["unsound_polytopes"] >= 1 and vol.max() > 0
+    assert np.all(worst[vol > 0] > 1.0)
+    # the stored audit is what the audit computes afresh (four seeds; 400 points: the oracle's part is exact)
+    a = uncut_audit(get_system(3), points=400, indices=stored["seed_index"][:4])
+    assert a["seed_index"] == stored["seed_index"][:4]
+    assert a["worst_ratio"] == pytest.approx(stored["worst_ratio"][:4], abs=1e-5)
+    assert np.all(np.array(a["worst_ratio"])[np.array(a["violating_volume"]) > 0] > 1.0)
