@@ -122,6 +122,10 @@ class Problem:
     options: dict = field(default_factory=dict)
     graph_estimator: str = "box-mc"
     graph_cache: bool = True
+    # what a planner keeps across the queries it answers on this library (`paamp_bench.planner`): each
+    # method files its own facts under its name; None is a cold solve (nothing carried in or out)
+    memory: dict | None = field(default=None, repr=False)
+    prebuilt_graph: ModeGraph | None = field(default=None, repr=False)  # a planner's graph, built once
 
     def __post_init__(self) -> None:
         self.x0 = np.asarray(self.x0, dtype=float)
@@ -146,7 +150,18 @@ class Problem:
 
     @cached_property
     def graph(self) -> ModeGraph:
+        if self.prebuilt_graph is not None:
+            return self.prebuilt_graph
         return mode_graph(self.library, self.graph_estimator, cache=self.graph_cache)
+
+    def recall(self, owner: str) -> dict:
+        """The facts `owner` (a method name) kept from earlier queries on this library: the planner's
+        store when the problem has one, else a fresh dictionary (a cold solve learns for itself only)."""
+        if self.memory is None:
+            return {}
+        if self.memory.setdefault("library_sha256", self.library.sha256) != self.library.sha256:
+            raise InputError("a planner's memory holds facts of another library: one planner per library")
+        return self.memory.setdefault(owner, {})
 
 
 class Formulation(ABC):

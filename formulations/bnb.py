@@ -250,6 +250,10 @@ class BranchAndBound(Formulation):
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
         backward = BackwardHull(builder, sg, problem.xf, stats) if opts["backward"] > 0 else None
+        # a prefix's forward reachability from x0 depends on neither l nor xf: shared by the horizons of
+        # this solve, and by later queries from the same x0 when a planner keeps the memory
+        prefix_ok = problem.recall(self.name).setdefault("prefix_ok", {}).setdefault(
+            tuple(float(v) for v in problem.x0), {})
         per_horizon = []
         status, message, solution = "infeasible", "", None
         for l in range(1, opts["max_horizon"] + 1):
@@ -261,7 +265,7 @@ class BranchAndBound(Formulation):
                 relax = HullRelaxation(builder, l, problem.x0, problem.xf)
                 t_build += bc.ms
             try:
-                solution = self._search(l, sg, opts, relax, seq_lp, problem, deadline, stats, backward)
+                solution = self._search(l, sg, opts, relax, seq_lp, problem, deadline, stats, prefix_ok, backward)
             except _Timeout:
                 per_horizon.append({"l": l, "status": "timeout", "t_solve_ms": hc.ms,
                                     "nodes": stats["nodes"] - nodes_before})
@@ -281,7 +285,6 @@ class BranchAndBound(Formulation):
             + stats["backward_node_lps"]
         res = self.base_result(problem, status, settings, t_solve_ms=t_solve, t_build_ms=t_build,
                                nodes=stats["nodes"], lps=lps, message=message, per_horizon=per_horizon)
-        stats.pop("_prefix_ok", None)
         res.settings["search_stats"] = stats
         if solution is not None:
             seq, W = solution
@@ -315,10 +318,9 @@ class BranchAndBound(Formulation):
         return allowed
 
     def _search(self, l: int, sg: "SearchGraph", opts: dict, relax, seq_lp, problem: Problem, deadline: float,
-                stats: dict, backward: "BackwardHull | None" = None):
+                stats: dict, prefix_ok: dict, backward: "BackwardHull | None" = None):
         """Depth-first over prefixes of length <= l; the first feasible leaf's (sequence, omegas), or None."""
         x0, xf, dist = problem.x0, problem.xf, sg.dist
-        prefix_ok = stats.setdefault("_prefix_ok", {})  # shared by the horizons of one solve
         stack: list[list[int]] = [[]]
         while stack:
             if time.perf_counter() >= deadline:

@@ -53,12 +53,13 @@ class Window:
     xf: bool
 
 
-def farkas_margin(model, y: np.ndarray) -> float:
-    """The relative Farkas margin (L - U) / (|y|_1 + |d|_1) of the dual ray y for the LP `model`
-    (rows row_lo <= A x <= row_hi, bounds col_lo <= x <= col_hi), taking the sign of y that proves
-    most; multipliers of the wrong sign on a one-sided row are set to zero first. -inf if neither
+def farkas_terms(model, y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
+    """For the sign of the dual ray y that proves most on the LP `model` (rows row_lo <= A x <= row_hi,
+    bounds col_lo <= x <= col_hi): (margin, ys, upper, scale) with margin = (L - U) / scale,
+    U = sum(upper), upper_i = max(ys_i row_lo_i, ys_i row_hi_i), scale = |ys|_1 + |A^T ys|_1.
+    Multipliers of the wrong sign on a one-sided row are set to zero first; margin -inf if neither
     sign proves anything."""
-    best = -np.inf
+    best = (-np.inf, None, None, 0.0)
     for sign in (1.0, -1.0):
         ys = sign * np.asarray(y, dtype=float)
         ys = np.where(np.isinf(model.row_lo) & (ys < 0), 0.0, ys)
@@ -70,8 +71,64 @@ def farkas_margin(model, y: np.ndarray) -> float:
         lower = np.minimum(d * model.col_lo, d * model.col_hi)
         scale = np.abs(ys).sum() + np.abs(d).sum()
         if scale > 0 and np.all(np.isfinite(upper)) and np.all(np.isfinite(lower)):
-            best = max(best, float((lower.sum() - upper.sum()) / scale))
+            margin = float((lower.sum() - upper.sum()) / scale)
+            if margin > best[0]:
+                best = (margin, ys, upper, float(scale))
     return best
+
+
+def farkas_margin(model, y: np.ndarray) -> float:
+    """The relative Farkas margin (L - U) / (|y|_1 + |d|_1) of the dual ray y for the LP `model`."""
+    return farkas_terms(model, y)[0]
+
+
+@dataclass(frozen=True)
+class BoundaryCertificate:
+    """A prefix (suffix) window's Farkas ray with its boundary state z = x0 (xf) as a parameter.
+
+    The boundary rows are equalities H z' = z, so they enter U(y) as y_b . z and nowhere else (A, the
+    bounds and the other rows do not depend on z): the same ray proves the window infeasible from
+    every x0 (to every xf) z with margin(z) = (offset - slope . z) / scale >= MARGIN. One query's
+    conflict is thereby a nogood for every later query whose boundary state lies in that half-plane.
+    """
+
+    kind: str  # "prefix" or "suffix"
+    sequence: tuple[int, ...]
+    slope: tuple[float, float]
+    offset: float
+    scale: float
+
+    @classmethod
+    def of(cls, kind: str, sequence, model, ys: np.ndarray, upper: np.ndarray, lower_minus_upper: float,
+           scale: float, rows: slice) -> "BoundaryCertificate":
+        slope = ys[rows]
+        z = model.row_hi[rows]  # the boundary state the window was proved for (row_lo == row_hi)
+        return cls(kind, tuple(int(p) for p in sequence), (float(slope[0]), float(slope[1])),
+                   float(lower_minus_upper + slope @ z), scale)
+
+
+class CertificateBank:
+    """A planner's boundary certificates of one kind (prefix or suffix), kept as one growing array so
+    that a new query instantiates all of them with one matrix product."""
+
+    def __init__(self) -> None:
+        self.sequences: list[tuple[int, ...]] = []
+        self._rows = np.empty((64, 4))  # slope (2), offset, scale
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    def add(self, c: BoundaryCertificate) -> None:
+        if len(self) == len(self._rows):
+            self._rows = np.vstack([self._rows, np.empty_like(self._rows)])
+        self._rows[len(self)] = (*c.slope, c.offset, c.scale)
+        self.sequences.append(c.sequence)
+
+    def holding_at(self, z) -> list[tuple[int, ...]]:
+        """The sequences whose certificate proves them infeasible at boundary state z (margin >= MARGIN)."""
+        rows = self._rows[:len(self)]
+        margin = (rows[:, 2] - rows[:, :2] @ np.asarray(z, float)) / rows[:, 3]
+        return [self.sequences[i] for i in np.flatnonzero(margin >= MARGIN)]
 
 
 class ConflictLP:
@@ -103,17 +160,28 @@ class ConflictLP:
         _, has_ray, y = self.h.getDualRay()
         return np.asarray(y, dtype=float) if has_ray else None
 
-    def proved(self, walk, window: Window, x0, xf) -> np.ndarray | None:
-        """The window's dual ray if its own LP is infeasible with Farkas margin >= MARGIN, else None."""
+    def proved(self, walk, window: Window, x0, xf) -> BoundaryCertificate | bool:
+        """Whether the window's own LP is infeasible with Farkas margin >= MARGIN; for a window with
+        exactly one boundary its certificate with that boundary state as a parameter (truthy)."""
         model = self.model(walk, window, x0, xf)
         y = self.ray(model)
-        return y if y is not None and farkas_margin(model, y) >= MARGIN else None
+        if y is None:
+            return False
+        margin, ys, upper, scale = farkas_terms(model, y)
+        if margin < MARGIN:
+            return False
+        if window.x0 == window.xf:
+            return True
+        seq = walk[window.first:window.last + 1]
+        rows = slice(0, 2) if window.x0 else slice(2 * len(seq), 2 * len(seq) + 2)
+        return BoundaryCertificate.of("prefix" if window.x0 else "suffix", seq, model, ys, upper,
+                                      margin * scale, scale, rows)
 
-    def conflict(self, walk, x0, xf, memo: "Memo") -> Window | None:
+    def conflict(self, walk, x0, xf, memo: "Memo") -> tuple[Window, BoundaryCertificate] | None:
         """The shortest infeasible prefix of an inadmissible walk (its LP with x0 and without xf), else
         its shortest infeasible suffix (with xf, without x0), each proved by its own LP's Farkas ray;
         None if neither exists (the conflict needs both ends: the walk alone, which no generator asks
-        again). Prefixes and suffixes proved feasible before, in `memo`, are not solved again; a
+        again). The window comes with its `BoundaryCertificate`, which a planner keeps for later queries. Prefixes and suffixes proved feasible before, in `memo`, are not solved again; a
         single polytope is feasible from x0 (to xf) by the graph's boundary edges, so the scan starts
         at two."""
         walk = [int(p) for p in walk]
@@ -121,14 +189,16 @@ class ConflictLP:
         for j in range(1, l):
             key = tuple(walk[:j + 1])
             if key not in memo.prefix_ok:
-                if self.proved(walk, Window(0, j, True, False), x0, xf) is not None:
-                    return Window(0, j, True, False)
+                certificate = self.proved(walk, Window(0, j, True, False), x0, xf)
+                if certificate:
+                    return Window(0, j, True, False), certificate
                 memo.prefix_ok.add(key)  # feasible (or not proved: then simply not learned)
         for i in range(l - 2, -1, -1):
             key = tuple(walk[i:])
             if key not in memo.suffix_ok:
-                if self.proved(walk, Window(i, l - 1, False, True), x0, xf) is not None:
-                    return Window(i, l - 1, False, True)
+                certificate = self.proved(walk, Window(i, l - 1, False, True), x0, xf)
+                if certificate:
+                    return Window(i, l - 1, False, True), certificate
                 memo.suffix_ok.add(key)
         return None
 
@@ -136,7 +206,7 @@ class ConflictLP:
         """A prefix or suffix window without its boundary rows, if that LP is still proved infeasible (a
         query-independent nogood, one LP); else w."""
         free = Window(w.first, w.last, False, False)
-        return free if (w.x0 or w.xf) and self.proved(walk, free, x0, xf) is not None else w
+        return free if (w.x0 or w.xf) and self.proved(walk, free, x0, xf) else w
 
 
 @dataclass
@@ -145,6 +215,18 @@ class Memo:
 
     prefix_ok: set = field(default_factory=set)
     suffix_ok: set = field(default_factory=set)
+
+    @classmethod
+    def recall(cls, store: dict, x0, xf) -> "Memo":
+        """The feasible prefixes from this very x0 and suffixes to this xf kept in a planner's `store`
+        (shared, so what this query finds stays for the next one with the same end)."""
+        return cls(store.setdefault("prefix_ok", {}).setdefault(_end(x0), set()),
+                   store.setdefault("suffix_ok", {}).setdefault(_end(xf), set()))
+
+
+def _end(x) -> tuple[float, float]:
+    """A boundary state as a dictionary key: prefix facts hold for exactly this x0 (suffix: this xf)."""
+    return tuple(float(v) for v in x)
 
 
 @dataclass
@@ -156,6 +238,25 @@ class Nogoods:
     prefix: set = field(default_factory=set)
     suffix: set = field(default_factory=set)
     version: int = 0
+
+    @classmethod
+    def recall(cls, store: dict, x0, xf) -> "Nogoods":
+        """The nogoods a planner's `store` holds for this query: every middle one (they hold for any
+        query on the library), the prefixes learned from this very x0 and the suffixes to this xf.
+        The sets are shared with the store, so what this query learns is kept for the next."""
+        nogoods = cls(store.setdefault("middle", {}), store.setdefault("prefix", {}).setdefault(_end(x0), set()),
+                      store.setdefault("suffix", {}).setdefault(_end(xf), set()))
+        for kind, z in (("prefix", x0), ("suffix", xf)):
+            bank = store.get(f"{kind}_certificates")
+            if bank is not None:
+                getattr(nogoods, kind).update(bank.holding_at(z))
+        nogoods.version = nogoods.count()
+        return nogoods
+
+    @staticmethod
+    def keep(store: dict, certificate: "BoundaryCertificate") -> None:
+        """File a boundary certificate in a planner's store, for the queries after this one."""
+        store.setdefault(f"{certificate.kind}_certificates", CertificateBank()).add(certificate)
 
     def add(self, walk, w: Window) -> tuple[str, tuple[int, ...]] | None:
         """Learn window w of walk; None (nothing learned) if it needs both x0 and xf: it then says only

@@ -20,6 +20,10 @@ in cost order is the same with or without it, since only walks proved
 infeasible are skipped; off by default because its conflict LPs cost more than
 the candidates it saves on most queries here, README "What the tables say"),
 generalise (False: try each learned prefix or suffix without its boundary).
+With a planner's memory (`Problem.memory`, `paamp_bench.planner`) the nogoods and the windows found
+feasible are kept across queries: middle nogoods for every query, prefix facts for the same x0,
+suffix facts for the same xf; `nogoods` counts those learned in this query, `nogoods_recalled` those
+it started with.
 k counts LP-checked candidates, as the paper's k does; `lps` counts every LP
 solved, the conflict LPs included.
 """
@@ -103,15 +107,19 @@ class SequenceThenSolve(ConflictLearning, Formulation):
         if opts["precondition"]:
             def pre(prefix: list[int]) -> bool:
                 return lp.solve(prefix, x0, None)[0]
-        nogoods = Nogoods() if opts["learn"] else None
+        recall = Stopwatch()  # per-query work on what a planner kept: counted in t_solve below
+        store = problem.recall(self.name)  # a warm planner's nogoods; empty for a cold solve
+        nogoods = Nogoods.recall(store, x0, xf) if opts["learn"] else None
+        t_recall = recall.ms
+        known = nogoods.count() if nogoods is not None else 0
         if nogoods is None:
             search = WalkSearch(succ, starts, goals, opts["lmin"], opts["max_segments"], precondition=pre)
         else:
             search = PrunedWalkSearch(succ, starts, goals, opts["lmin"], opts["max_segments"], precondition=pre,
                                       nogoods=nogoods)
-            conflicts, memo = self.conflict_lp(builder), Memo()
+            conflicts, memo = self.conflict_lp(builder), Memo.recall(store, x0, xf)
             conflict_lps0 = conflicts.lps
-        t_init = init.ms
+        t_init = init.ms - t_recall
 
         clock = Stopwatch()
         k = skipped = 0
@@ -130,11 +138,14 @@ class SequenceThenSolve(ConflictLearning, Formulation):
                 status, walk, omegas = "solved", walk_candidate, W
                 break
             if nogoods is not None:
-                window = conflicts.conflict(walk_candidate, x0, xf, memo)
-                if window is not None:
+                found = conflicts.conflict(walk_candidate, x0, xf, memo)
+                if found is not None:
+                    window, certificate = found
                     if opts["generalise"]:
                         window = conflicts.generalise(walk_candidate, window, x0, xf)
                     nogoods.add(walk_candidate, window)
+                    if (window.x0 or window.xf) and problem.memory is not None:
+                        Nogoods.keep(store, certificate)  # a middle nogood holds for every query as it is
             if limit is not None and k >= limit:
                 message = f"max_candidates = {limit} reached without an admissible sequence"
                 break
@@ -145,14 +156,15 @@ class SequenceThenSolve(ConflictLearning, Formulation):
         else:
             message = (f"every walk of at most {opts['max_segments']} segments in G_full was tested "
                        f"({k} candidates{'; edges below mu pruned' if opts['prune'] else ''}): none admissible")
-        t_solve = clock.ms
+        t_solve = clock.ms + t_recall
         n_lps = lp.count - lp_count0
         stats = dict(search.stats, lps=n_lps, **{f"cost_{k_}": v for k_, v in fit.items()})
         if nogoods is not None:
             conflict_lps = conflicts.lps - conflict_lps0
             n_lps += conflict_lps
             stats.update(lps=n_lps, conflict_lps=conflict_lps, candidates_skipped=skipped,
-                         walks_pruned=search.stats.get("pruned", 0), nogoods=nogoods.count(),
+                         walks_pruned=search.stats.get("pruned", 0), nogoods=nogoods.count() - known,
+                         nogoods_recalled=known,
                          nogoods_middle=sum(len(v) for v in nogoods.middle.values()),
                          nogoods_prefix=len(nogoods.prefix), nogoods_suffix=len(nogoods.suffix),
                          nogood_length_max=max((len(q) for v in nogoods.middle.values() for q in v), default=0))

@@ -205,13 +205,11 @@ def _options(args) -> dict:
 
 
 def cmd_solve(args) -> int:
-    from formulations import Problem, get_method
+    from .planner import Planner
 
-    method = get_method(args.method)
     lib = _load(args)
-    problem = Problem(lib, args.x0, args.xf, time_limit=args.time_limit, max_candidates=args.max_candidates,
-                      options=_options(args))
-    result = method.run(problem)
+    result = Planner(lib, args.method, _options(args)).plan(args.x0, args.xf, time_limit=args.time_limit,
+                                                          max_candidates=args.max_candidates)
     if args.dense_check and result.omegas:
         v = result.verification
         result.settings["dense_check"] = {"dense_max_torque": v.get("dense_max_torque"),
@@ -232,6 +230,37 @@ def cmd_solve(args) -> int:
         if result.message:
             print(f"  note        {result.message}")
     return 0 if result.status == "solved" else 1
+
+
+def cmd_replan(args) -> int:
+    import numpy as np
+    import pandas as pd
+
+    from .planner import cold_and_warm
+    from .queries import load_query_set
+
+    lib = _load(args)
+    kinds = args.kinds.split(",") if args.kinds else ["swing-up", "planted", "random"]
+    queries = [q for q in load_query_set(args.system) if q["kind"] in kinds][:args.first]
+    if not queries:
+        raise InputError(f"system {args.system}: no query of kinds {kinds} in its query set")
+
+    def show(row: dict) -> None:
+        if not args.json:
+            print(f"query {row['query']:3d} {row['kind']:9s} cold {row['status_cold']} l={row['l_cold']} "
+                  f"k={row['k_cold']} {row['t_solve_ms_cold'] or 0:8.1f} ms | warm {row['status_warm']} "
+                  f"l={row['l_warm']} k={row['k_warm']} {row['t_solve_ms_warm'] or 0:8.1f} ms"
+                  f"{'' if row['same'] else '  ANSWERS DIFFER'}", flush=True)
+
+    rows = cold_and_warm(lib, args.method, _options(args), queries, args.time_limit, progress=show)
+    df = pd.DataFrame(rows)
+    if args.json:
+        print(df.to_json(orient="records", indent=1))
+    else:
+        cold, warm = np.median(df.t_solve_ms_cold.fillna(0)), np.median(df.t_solve_ms_warm.fillna(0))
+        print(f"system {args.system} {args.method}: {len(df)} queries, {int(df.same.sum())} with the same answer; "
+              f"median t_solve cold {cold:.1f} ms, warm {warm:.1f} ms (warm/cold {warm / cold:.2f})")
+    return 0 if df.same.all() else 1
 
 
 def cmd_direct(args) -> int:
@@ -484,6 +513,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", default=0, type=int, help="random seed (the set is deterministic given it)")
     s.add_argument("--check", action="store_true", help="load the committed sets and re-check every planted plan")
     s.add_argument("--dry-run", action="store_true", help="build the sets but write nothing")
+
+    s = command("replan", "answer a system's query set twice, by a cold planner (each query alone) and a warm "
+                          "one (one planner keeps what it learns), and compare (exit 1 if an answer differs)",
+                cmd_replan, epilog="Method options (--option KEY=VALUE, JSON values):\n" + methods_help())
+    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
+    s.add_argument("--method", default="sts", help="a registered method (see `methods`)")
+    s.add_argument("--option", action="append", metavar="KEY=VALUE",
+                   help="method option, value in JSON; repeatable (sts learns only with learn=true)")
+    s.add_argument("--kinds", help="query kinds, comma-separated: swing-up, planted, random (default: all)")
+    s.add_argument("--first", type=_positive_int("--first"), help="only the first N queries of those kinds")
+    s.add_argument("--time-limit", type=_finite_float("--time-limit"), default=10.0, help="seconds per query")
+    s.add_argument("--json", action="store_true", help="one JSON row per query instead of lines")
 
     s = command("export", "write the exact model a method solves (MPS or LP) with a JSON manifest", cmd_export)
     s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")

@@ -1,9 +1,11 @@
 """The timing harness: what a cell runs and how it is timed (part of every record's code identity).
 
-- `run_cell`: loads the cell's library, makes `warmup` untimed solves of another query
-  (x0 to x0, holding the start: no timed solve is warmed up on the query it times), then
-  one `Formulation.run` (solve + independent verification), timed inside the method by a
-  monotonic clock around what the paper times.
+- `run_cell`: loads the cell's library into a fresh `Planner`, makes `warmup` untimed
+  solves of another query (x0 to x0, holding the start: no timed solve is warmed up on the
+  query it times) and forgets them, then one `Formulation.run` (solve + independent
+  verification) per query, timed inside the method by a monotonic clock around what the
+  paper times. A query-set cell runs the whole set in one process: warm through that one
+  planner, cold with a fresh planner per query.
 - `CellProcess`: the cell in a forked child with a hard wall-clock limit (time limit x 1.5
   + 30 s); a hang or a crash becomes a result with status timeout or error.
 - `calibration_ms`: the yardstick LP that regressions divide by.
@@ -28,14 +30,23 @@ from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
 
 @dataclass(frozen=True)
 class Cell:
+    """One unit of work in one process: a key (one query), or the keys of a query set (`queries`, in
+    order): planner "warm" runs them through one planner, "cold" gives each a fresh one."""
+
     key: CellKey
     repeat: int
     warmup: int = 0
+    queries: tuple[CellKey, ...] = ()
+
+    @property
+    def keys(self) -> tuple[CellKey, ...]:
+        return self.queries or (self.key,)
 
     @property
     def label(self) -> str:
         opts = ",".join(f"{k}={json.dumps(v)}" for k, v in variant(self.key).items())
-        return f"{self.key.label}{f' [{opts}]' if opts else ''} r{self.repeat}"
+        what = f"{self.key.label}{f' [{opts}]' if opts else ''} r{self.repeat}"
+        return what if not self.queries else f"{what} ({len(self.queries)} queries)"
 
 
 def variant(key: CellKey) -> dict:
@@ -73,25 +84,40 @@ def calibration_ms(repeats: int = 41) -> float:
 
 
 # ---- one cell -------------------------------------------------------------------------------------
-def run_cell(cell: Cell) -> tuple[dict, float]:
-    """Run one cell in this process: (the result's JSON, wall seconds). The child side."""
-    from formulations import Problem, get_method
+def run_cell(cell: Cell) -> tuple[list[dict], float]:
+    """Run one cell in this process: (each query's result JSON, wall seconds). The child side.
 
+    Every query is answered by a planner that starts cold: compiled, warmed up untimed on another
+    query (x0 to x0) and made to forget what that taught it. A warm cell's queries then go in order
+    through that one planner, which keeps what it learns (`Planner`); a cold cell gives each query a
+    planner of its own (a cold query-set cell is only a batch: one process, one library load).
+    """
     from .library import library_path, load_library
 
     t0 = time.perf_counter()
     key = cell.key
     lib = load_library(library_path(key.system, key.library_role), key.system)
-    method = get_method(key.method)
-    if cell.warmup:
-        # untimed, on another query (hold x0): loads caches and code paths as a running planner has them;
-        # capped at 1 s because a cold start costs well under a millisecond and cannot matter to slower solves
-        warm = Problem(lib, key.x0, key.x0, time_limit=min(key.time_limit, 1.0), options=key.options)
-        for _ in range(cell.warmup):
-            method.solve(warm)
-    problem = Problem(lib, key.x0, key.xf, time_limit=key.time_limit, options=key.options)
-    result = method.run(problem)
-    return result.to_json(), time.perf_counter() - t0
+    warm = key.planner == "warm"
+    planner = None
+    results = []
+    for k in cell.keys:
+        if planner is None or not warm:
+            planner = _cold_planner(lib, k, cell.warmup)
+        results.append(planner.plan(k.x0, k.xf, time_limit=k.time_limit, remember=warm).to_json())
+    return results, time.perf_counter() - t0
+
+
+def _cold_planner(lib, key: CellKey, warmup: int):
+    """A fresh planner for `key`'s method, after `warmup` untimed solves of another query (hold x0):
+    they load caches and code paths as a running planner has them (capped at 1 s: a cold start costs
+    well under a millisecond and cannot matter to slower solves); what they taught it is forgotten."""
+    from .planner import Planner
+
+    planner = Planner(lib, key.method, key.options)
+    for _ in range(warmup):
+        planner.plan(key.x0, key.x0, time_limit=min(key.time_limit, 1.0), remember=False)
+    planner.forget()
+    return planner
 
 
 def failure_result(key: CellKey, status: str, message: str) -> Result:
@@ -121,8 +147,9 @@ def _child(cell: Cell, conn) -> None:
         conn.close()
 
 
-def hard_limit(key: CellKey) -> float:
-    return key.time_limit * 1.5 + 30.0
+def hard_limit(cell: Cell) -> float:
+    """The wall-clock limit of a cell's child: 1.5 x the time limits of its queries + 30 s."""
+    return sum(k.time_limit for k in cell.keys) * 1.5 + 30.0
 
 
 class CellProcess:
@@ -137,9 +164,10 @@ class CellProcess:
         self.proc.start()
         send.close()
 
-    def poll(self) -> tuple[Result, float | None] | None:
-        """(result, wall seconds) once the child is done or killed at its hard limit; None while it runs."""
-        key = self.cell.key
+    def poll(self) -> tuple[list[Result], float | None] | None:
+        """(one result per key of the cell, wall seconds) once the child is done or killed at its hard
+        limit; None while it runs. A failed replanning cell fails every query of it."""
+        keys = self.cell.keys
         if self.recv.poll():
             try:
                 kind, payload = self.recv.recv()
@@ -147,16 +175,17 @@ class CellProcess:
                 kind, payload = "crash", None
             self.proc.join(5)
             if kind == "ok":
-                return Result.from_json(payload[0]), payload[1]
+                return [Result.from_json(r) for r in payload[0]], payload[1]
             if kind == "error":
-                return failure_result(key, "error", payload), None
+                return [failure_result(k, "error", payload) for k in keys], None
         if not self.proc.is_alive():
             self.proc.join()
-            return failure_result(key, "error", f"solver process died (exit code {self.proc.exitcode}) "
-                                                "without a result"), None
-        if time.perf_counter() - self.start > hard_limit(key):
+            return [failure_result(k, "error", f"solver process died (exit code {self.proc.exitcode}) "
+                                               "without a result") for k in keys], None
+        limit = hard_limit(self.cell)
+        if time.perf_counter() - self.start > limit:
             self.proc.kill()
             self.proc.join()
-            return failure_result(key, "timeout", f"killed at the hard limit of {hard_limit(key):.0f} s (the solver "
-                                                  f"ignored its own {key.time_limit:g} s limit)"), None
+            return [failure_result(k, "timeout", f"killed at the hard limit of {limit:.0f} s (the solver "
+                                                 f"ignored its own {k.time_limit:g} s limit)") for k in keys], None
         return None

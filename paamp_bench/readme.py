@@ -48,6 +48,8 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             _md(tables["reference"]), "", "**Branch-and-bound rules**", "", _md(tables["bnb_rules"]), "",
             "**Sequence-then-solve: what conflict learning earns** (k: LP-checked candidates; LPs: all, "
             "conflict LPs included)", "", _md(tables["sts_learning"]), "",
+            "**Replanning: one planner across each system's query set** (cold: each query alone; warm: the set "
+            "in order through one planner that keeps its nogoods)", "", _md(tables["replanning"]), "",
             "**The libraries on the same queries**", "", _md(tables["decompositions"]), "",
             f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
             + ", ".join(f"[{k}]({plots}/trajectory-system-{k}.png)" for k in SYSTEMS)

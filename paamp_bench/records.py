@@ -125,15 +125,23 @@ class CellKey:
     xf: tuple[float, float]
     time_limit: float
     library_role: str = "default"
+    # `query_set`: the digest of the query set this query is `position` of ("" outside any set);
+    # planner "cold": the query alone on a fresh planner, "warm": the set run in order through one
+    planner: str = "cold"
+    query_set: str = ""
+    position: int = -1
 
     def to_json(self) -> dict:
-        return {"system": int(self.system), "method": self.method, "options": self.options,
-                "x0": [float(v) for v in self.x0], "xf": [float(v) for v in self.xf],
-                "time_limit": float(self.time_limit), "library_role": self.library_role}
+        out = {"system": int(self.system), "method": self.method, "options": self.options,
+               "x0": [float(v) for v in self.x0], "xf": [float(v) for v in self.xf],
+               "time_limit": float(self.time_limit), "library_role": self.library_role}
+        if self.query_set:  # a key outside any query set has the digest it had before query sets existed
+            out.update(planner=self.planner, query_set=self.query_set, position=int(self.position))
+        return out
 
     @property
     def digest(self) -> str:
-        return _digest(self.to_json())
+        return canonical_digest(self.to_json())
 
     def __hash__(self) -> int:  # options is a dict: hash the canonical form
         return hash(self.digest)
@@ -141,7 +149,8 @@ class CellKey:
     @property
     def label(self) -> str:
         """A short human label: s8/sts lmax=9 @certified-band (options at their defaults left out)."""
-        return f"s{self.system}/{self.method}" + ("" if self.library_role == "default" else f"@{self.library_role}")
+        return (f"s{self.system}/{self.method}" + ("" if self.library_role == "default" else f"@{self.library_role}")
+                + ("" if not self.query_set else f" {self.planner}#{self.position}"))
 
 
 @dataclass(frozen=True)
@@ -165,7 +174,7 @@ class Provenance:
 
     @property
     def digest(self) -> str:
-        return _digest(self.identity())
+        return canonical_digest(self.identity())
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -202,7 +211,8 @@ class Record:
             raise ValueError(f"not a record of schema {RECORD_SCHEMA}")
         k = dict(data["key"])
         key = CellKey(int(k["system"]), str(k["method"]), dict(k["options"]), tuple(map(float, k["x0"])),
-                      tuple(map(float, k["xf"])), float(k["time_limit"]), str(k["library_role"]))
+                      tuple(map(float, k["xf"])), float(k["time_limit"]), str(k["library_role"]),
+                      str(k.get("planner", "cold")), str(k.get("query_set", "")), int(k.get("position", -1)))
         p = dict(data["provenance"])
         p["code_files"] = tuple(p["code_files"])
         return cls(key, int(data["repeat"]), Provenance(**p), Result.from_json(data["result"]),
@@ -214,7 +224,8 @@ def record_file_name(key: CellKey, provenance: Provenance, repeat: int) -> str:
     return f"{key.digest[:16]}-{provenance.digest[:12]}-r{int(repeat)}.json"
 
 
-def _digest(obj: Any) -> str:
+def canonical_digest(obj: Any) -> str:
+    """sha256 of the object's canonical JSON (keys sorted): how keys and provenances are named."""
     return hashlib.sha256(json.dumps(clean_json(obj), sort_keys=True).encode()).hexdigest()
 
 
@@ -306,7 +317,9 @@ def schema() -> dict[str, str]:
 
 def flatten(record: Record) -> dict:
     """One row of the Results table."""
-    row = {"key": record.key.digest[:16], **record.key.to_json(), "repeat": record.repeat,
+    key = record.key
+    row = {"key": key.digest[:16], **key.to_json(), "planner": key.planner, "query_set": key.query_set,
+           "position": int(key.position), "repeat": record.repeat,
            **record.provenance.to_json()}
     row.update({name: getattr(record, name) for name in RUN_FIELDS})
     res = asdict(record.result)

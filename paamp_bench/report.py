@@ -49,6 +49,9 @@ def cell_table(frame: pd.DataFrame) -> pd.DataFrame:
     # sts with conflict learning is an ablation, not the paper's configuration (its own table)
     cells["learn"] = cells["options"].map(lambda o: bool(o.get("learn", False) or o.get("generalise", False)))
     cells["solved"] = (cells["status"] == "solved").fillna(False).to_numpy(dtype=bool)
+    # a query-set cell (cold or warm) answers a query of a committed set: the replanning table's, never
+    # merged into the paper's swing-up tables
+    cells["in_set"] = cells["query_set"].fillna("").astype(str) != ""
     cells["per_horizon_ms"] = cells["per_horizon"].map(
         lambda hs: " ".join(f"{h.get('t_solve_ms', 0.0):.1f}" for h in hs) if isinstance(hs, list) else "")
     for col in ("rows", "cols", "binaries"):
@@ -312,6 +315,37 @@ def table_sts_learning(cells: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def table_replanning(cells: pd.DataFrame) -> pd.DataFrame:
+    """Per system, library and method configuration: its query set answered cold (each query alone on a
+    fresh planner) and warm (the set in order through one planner). Answers compared per query (status,
+    l, sequence); medians of the effective time (t_solve if solved, else the time limit) over the
+    queries both answered, and of k and LPs; the warm/cold ratio of the medians."""
+    qs = cells[cells.in_set]
+    rows = []
+    for (system, role, method, variant, _), g in qs.groupby(["system", "library_role", "method",
+                                                               "variant_label", "query_set"], sort=True):
+        cold, warm = g[g.planner == "cold"].set_index("position"), g[g.planner == "warm"].set_index("position")
+        both = cold.index.intersection(warm.index)
+        if not len(both):
+            continue
+        c, w = cold.loc[both], warm.loc[both]
+        same = [(a.status, a.l, list(a.sequence)) == (b.status, b.l, list(b.sequence))
+                for (_, a), (_, b) in zip(c.iterrows(), w.iterrows())]
+        recalled = [r.settings.get("search_stats", {}).get("nogoods_recalled", 0) if isinstance(r.settings, dict)
+                    else 0 for _, r in w.iterrows()]
+        tc, tw = float(np.median(c.t_eff_ms)), float(np.median(w.t_eff_ms))
+        rows.append({"W #": int(system), "library": role, "method": method, "options": variant,
+                     "queries": len(both), "solved cold": int(c.solved.sum()), "solved warm": int(w.solved.sum()),
+                     "same answer": f"{sum(same)}/{len(same)}",
+                     "median t cold (ms)": _fmt(tc, 1), "median t warm (ms)": _fmt(tw, 1),
+                     "warm/cold": _fmt(tw / tc, 2) if tc else "",
+                     "median k cold": _fmt(np.median(c.k.astype(float)), 0) if c.k.notna().any() else "",
+                     "median k warm": _fmt(np.median(w.k.astype(float)), 0) if w.k.notna().any() else "",
+                     "LPs cold": _fmt(c.lps.astype(float).sum(), 0), "LPs warm": _fmt(w.lps.astype(float).sum(), 0),
+                     "nogoods recalled (median)": _fmt(np.median(recalled), 0)})
+    return pd.DataFrame(rows)
+
+
 def table_support_rows(cells: pd.DataFrame) -> pd.DataFrame:
     """Big-M with its aggregated support rows (default) beside the textbook big-M, same backend."""
     c = _default(cells)
@@ -360,13 +394,15 @@ def table_effort(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
-    """Every table of the report, by name: what REPORT.md and README's section are written from."""
+    """Every table of the report, by name: what REPORT.md and README's section are written from. The
+    query-set cells go to the replanning table only; every other table is of the swing-up cells."""
+    every, cells = cells, cells[~cells.in_set]
     detail, summary = table_formulations(cells)
     return {"ii": table_ii(cells), "iii": table_iii(cells), "precondition": table_precondition(cells),
             "formulations": summary, "formulations_detail": detail, "horizons": table_horizons(cells),
             "support_rows": table_support_rows(cells), "reference": table_reference(cells),
             "effort": table_effort(cells), "bnb_rules": table_bnb_rules(cells),
-            "sts_learning": table_sts_learning(cells),
+            "sts_learning": table_sts_learning(cells), "replanning": table_replanning(every),
             "decompositions": table_decompositions(cells)}
 
 
@@ -399,6 +435,15 @@ SECTIONS = (
      "containing one is generated or checked; `generalise`: each also tried without its boundary rows (a nogood "
      "for every query). k counts LP-checked candidates as the paper's k does; `LPs` counts every LP solved, the "
      "conflict LPs included. `same plan`: the first admissible walk is the same, as it must be."),
+    ("replanning", "Replanning: one planner across a query set",
+     "Each system's committed query set (`results/queries/`: the swing-up, planted queries with a known plan "
+     "on W_d, random pairs) answered cold, each query alone on a fresh planner (compiled, graph built, nothing "
+     "learned), and warm, the set in order through one planner that keeps what it learned "
+     "(`paamp_bench/planner.py`): sts's middle nogoods, and each prefix (suffix) nogood's Farkas certificate "
+     "with x0 (xf) as a parameter, which proves that window infeasible for every later query whose x0 (xf) "
+     "lies in the certificate's half-plane with the same 1e-4 margin. `same answer`: status, l and sequence "
+     "agree, as they must (only candidates proved infeasible are skipped). Times are medians over the "
+     "queries (t_solve, or the time limit if unsolved); the recall of kept nogoods is inside t_solve."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
      "backward 1; relax off)."),
@@ -559,8 +604,9 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
         raise InputError(f"--out {out}: give a file name in an existing folder")
     if update_readme is None:
         update_readme = location.resolve() == (ROOT / "results" / "records").resolve()
-    cells = cell_table(frame)
-    t = tables(cells)
+    every = cell_table(frame)
+    t = tables(every)
+    cells = every[~every.in_set]  # the swing-up cells the plots draw
     facts = library_facts()
     roles = sorted(set(cells.library_role), key=lambda r: (r != "default", r))
     plots = out.parent / "plots"

@@ -37,14 +37,15 @@ from .errors import InputError
 from .fsutil import atomic_write
 from .leases import DEFAULT_TTL_S, Lease, claim
 from .harness import Cell, CellProcess, calibration_ms, failure_result, run_cell, variant
-from .records import ROOT, CellKey, Provenance, Record, Result, hash_files, method_code_files, record_file_name
+from .records import ROOT, CellKey, Provenance, Record, Result, canonical_digest, hash_files, method_code_files, record_file_name
 from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
 
 GRID_DIR = ROOT / "grids"
 RESULTS = ROOT / "results"
 DEFAULT_RECORDS = RESULTS / "records"
 DEFAULT_TIME_LIMIT = 60.0
-GRID_FIELDS = {"method", "systems", "options", "library", "repeats", "time_limit", "queries"}
+GRID_FIELDS = {"method", "systems", "options", "library", "repeats", "time_limit", "queries", "planner"}
+PLANNERS = ("cold", "warm")
 
 
 # ---- grids --------------------------------------------------------------------------------------
@@ -139,13 +140,38 @@ def expand(grid: dict, systems: list[int] | None = None, methods: list[str] | No
             grid.get("time_limit", {}), method, DEFAULT_TIME_LIMIT)))
         warm = int(_per_method(grid.get("warmup", {}), method, 0))
         role = entry.get("library", "default")
+        planner = entry.get("planner", "cold")
+        if planner not in PLANNERS:
+            raise InputError(f"grid entry {entry!r}: planner is cold (each query alone, the default) or warm "
+                             "(the whole query list through one planner, in order)")
         chosen = [s for s in entry.get("systems", sorted(SYSTEMS)) if not systems or s in systems]
         for sid in chosen:
             if sid not in SYSTEMS:
                 raise InputError(f"grid names unknown system {sid!r}")
-            for (x0, xf), r in itertools.product(_queries(entry, sid), range(reps)):
-                cells.append(Cell(CellKey(int(sid), method, options, x0, xf, float(limit), role), r, warm))
+            queries = _queries(entry, sid)
+            if planner == "warm" and not isinstance(entry.get("queries"), dict):
+                raise InputError(f"grid entry {entry!r}: planner warm runs a query set: give queries as "
+                                 '{"kinds": [...], "first": N}')
+            keys = _query_keys(int(sid), method, options, queries, float(limit), role, planner,
+                               isinstance(entry.get("queries"), dict))
+            if isinstance(entry.get("queries"), dict):  # a query set: one process per set and repeat
+                cells.extend(Cell(keys[0], r, warm, queries=tuple(keys)) for r in range(reps))
+                continue
+            for key, r in itertools.product(keys, range(reps)):
+                cells.append(Cell(key, r, warm))
     return cells
+
+
+def _query_keys(sid: int, method: str, options: dict, queries: list, limit: float, role: str, planner: str,
+                query_set: bool) -> list[CellKey]:
+    """One key per query. A query set's keys carry its digest (of the ordered query list) and each
+    query's position, so they never merge with the swing-up cells of the paper's tables; "warm" keys are
+    answered in that order by one planner (the same query at another place is another question)."""
+    if not query_set:
+        return [CellKey(sid, method, options, x0, xf, limit, role) for x0, xf in queries]
+    digest = canonical_digest([[list(x0), list(xf)] for x0, xf in queries])[:16]
+    return [CellKey(sid, method, options, x0, xf, limit, role, planner, digest, i)
+            for i, (x0, xf) in enumerate(queries)]
 
 
 # ---- provenance -----------------------------------------------------------------------------------
@@ -235,8 +261,8 @@ def run_grid(cells: list[Cell], location: Path, workers: int = 1, progress: bool
     prov = ProvenanceOf()
     planned = [(c, prov(c.key)) for c in cells]
 
-    def done(cell: Cell, p: Provenance) -> bool:
-        return (location / record_file_name(cell.key, p, cell.repeat)).is_file()
+    def done(cell: Cell, p: Provenance) -> bool:  # a replanning cell is done when every query of it is
+        return all((location / record_file_name(k, p, cell.repeat)).is_file() for k in cell.keys)
 
     todo = planned if fresh else [(c, p) for c, p in planned if not done(c, p)]
     counts = {"cells": len(cells), "skipped": len(cells) - len(todo), "ran": 0, "by_others": 0}
@@ -245,16 +271,19 @@ def run_grid(cells: list[Cell], location: Path, workers: int = 1, progress: bool
     calibration = calibration_ms()
     bar = CellProgress(len(todo), enable=progress)
 
-    def record(cell: Cell, p: Provenance, result: Result, wall: float | None, lease: Lease | None) -> None:
+    def record(cell: Cell, p: Provenance, results: list[Result], wall: float | None, lease: Lease | None) -> None:
+        """One record per query of the cell (cell_wall_s: the whole cell's wall time, for a replanning
+        cell its whole sequence)."""
         stamped = Provenance(**{**p.to_json(), "code_files": p.code_files,
                                 "timestamp": datetime.now(timezone.utc).isoformat(timespec="seconds")})
-        rec = Record(cell.key, cell.repeat, stamped, result, round(calibration, 5),
-                     None if wall is None else round(wall, 3), cell.warmup, variant(cell.key))
-        atomic_write(location / rec.file_name, json.dumps(rec.to_json(), indent=1) + "\n")
+        for key, result in zip(cell.keys, results, strict=True):
+            rec = Record(key, cell.repeat, stamped, result, round(calibration, 5),
+                         None if wall is None else round(wall, 3), cell.warmup, variant(key))
+            atomic_write(location / rec.file_name, json.dumps(rec.to_json(), indent=1) + "\n")
         if lease is not None:
             lease.release()
         counts["ran"] += 1
-        bar.finished(cell.label, result)
+        bar.finished(cell.label, results[-1])
 
     if scheduler:
         _run_dask(todo, scheduler, record, leases, lease_ttl)
@@ -316,13 +345,13 @@ def _run_dask(todo, scheduler: str, record, leases: Path, lease_ttl: float) -> N
                 futures[client.submit(_run_isolated, cell, pure=False)] = (cell, p, lease)
         for fut in as_completed(futures):
             cell, p, lease = futures[fut]
-            result, wall = fut.result()
-            record(cell, p, Result.from_json(result), wall, lease)
+            results, wall = fut.result()
+            record(cell, p, [Result.from_json(r) for r in results], wall, lease)
             for _, _, other in futures.values():
                 other.renew()
 
 
-def _run_isolated(cell: Cell) -> tuple[dict, float | None]:
+def _run_isolated(cell: Cell) -> tuple[list[dict], float | None]:
     """For Dask workers: the same forked child with its hard limit, run inside the worker.
 
     A daemonic worker process may not fork children; there the cell runs in the worker
@@ -333,10 +362,10 @@ def _run_isolated(cell: Cell) -> tuple[dict, float | None]:
         try:
             return run_cell(cell)
         except Exception as exc:  # noqa: BLE001 - an error record, as for a forked child
-            return failure_result(cell.key, "error", f"{type(exc).__name__}: {exc}").to_json(), None
+            return [failure_result(k, "error", f"{type(exc).__name__}: {exc}").to_json() for k in cell.keys], None
     cp = CellProcess(cell)
     while True:
         out = cp.poll()
         if out is not None:
-            return out[0].to_json(), out[1]
+            return [r.to_json() for r in out[0]], out[1]
         time.sleep(0.01)

@@ -93,10 +93,13 @@ def test_every_learned_nogood_is_infeasible(lib3):
     for walk, _ in search:
         if walk == off.sequence:
             break
-        w = conflicts.conflict(walk, X0, XF, memo)
-        if w is None:  # the conflict needs both ends: the whole walk must then be infeasible
+        found = conflicts.conflict(walk, X0, XF, memo)
+        if found is None:  # the conflict needs both ends: the whole walk must then be infeasible
             assert not _feasible_by_scipy(conflicts.model(walk, Window(0, len(walk) - 1, True, True), X0, XF))
             continue
+        w, certificate = found
+        assert certificate.kind == ("prefix" if w.x0 else "suffix")
+        assert certificate.sequence == tuple(walk[w.first:w.last + 1])
         assert ng.add(walk, w) is not None
         kind = "prefix" if w.x0 else "suffix" if w.xf else "middle"
         model = conflicts.model(walk, w, X0, XF)
