@@ -53,13 +53,14 @@ class Window:
     xf: bool
 
 
-def farkas_terms(model, y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
+def farkas_terms(model, y: np.ndarray) -> tuple[float, np.ndarray | None, float]:
     """For the sign of the dual ray y that proves most on the LP `model` (rows row_lo <= A x <= row_hi,
-    bounds col_lo <= x <= col_hi): (margin, ys, upper, scale) with margin = (L - U) / scale,
-    U = sum(upper), upper_i = max(ys_i row_lo_i, ys_i row_hi_i), scale = |ys|_1 + |A^T ys|_1.
+    bounds col_lo <= x <= col_hi): (margin, ys, scale) with margin = (L - U) / scale,
+    U = sum_i max(ys_i row_lo_i, ys_i row_hi_i), L = sum_j min(d_j col_lo_j, d_j col_hi_j), d = A^T ys,
+    scale = |ys|_1 + |d|_1.
     Multipliers of the wrong sign on a one-sided row are set to zero first; margin -inf if neither
     sign proves anything."""
-    best = (-np.inf, None, None, 0.0)
+    best = (-np.inf, None, 0.0)
     for sign in (1.0, -1.0):
         ys = sign * np.asarray(y, dtype=float)
         ys = np.where(np.isinf(model.row_lo) & (ys < 0), 0.0, ys)
@@ -73,7 +74,7 @@ def farkas_terms(model, y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, f
         if scale > 0 and np.all(np.isfinite(upper)) and np.all(np.isfinite(lower)):
             margin = float((lower.sum() - upper.sum()) / scale)
             if margin > best[0]:
-                best = (margin, ys, upper, float(scale))
+                best = (margin, ys, float(scale))
     return best
 
 
@@ -99,8 +100,10 @@ class BoundaryCertificate:
     scale: float
 
     @classmethod
-    def of(cls, kind: str, sequence, model, ys: np.ndarray, upper: np.ndarray, lower_minus_upper: float,
-           scale: float, rows: slice) -> "BoundaryCertificate":
+    def of(cls, kind: str, sequence, model, ys: np.ndarray, lower_minus_upper: float, scale: float,
+           rows: slice) -> "BoundaryCertificate":
+        """From the ray ys (its sign chosen by `farkas_terms`) of the window LP `model`, whose boundary
+        rows are `rows`: L - U at that LP is `lower_minus_upper`; the boundary's own term is moved out."""
         slope = ys[rows]
         z = model.row_hi[rows]  # the boundary state the window was proved for (row_lo == row_hi)
         return cls(kind, tuple(int(p) for p in sequence), (float(slope[0]), float(slope[1])),
@@ -167,21 +170,22 @@ class ConflictLP:
         y = self.ray(model)
         if y is None:
             return False
-        margin, ys, upper, scale = farkas_terms(model, y)
+        margin, ys, scale = farkas_terms(model, y)
         if margin < MARGIN:
             return False
         if window.x0 == window.xf:
             return True
         seq = walk[window.first:window.last + 1]
         rows = slice(0, 2) if window.x0 else slice(2 * len(seq), 2 * len(seq) + 2)
-        return BoundaryCertificate.of("prefix" if window.x0 else "suffix", seq, model, ys, upper,
-                                      margin * scale, scale, rows)
+        return BoundaryCertificate.of("prefix" if window.x0 else "suffix", seq, model, ys, margin * scale, scale,
+                                      rows)
 
     def conflict(self, walk, x0, xf, memo: "Memo") -> tuple[Window, BoundaryCertificate] | None:
         """The shortest infeasible prefix of an inadmissible walk (its LP with x0 and without xf), else
         its shortest infeasible suffix (with xf, without x0), each proved by its own LP's Farkas ray;
         None if neither exists (the conflict needs both ends: the walk alone, which no generator asks
-        again). The window comes with its `BoundaryCertificate`, which a planner keeps for later queries. Prefixes and suffixes proved feasible before, in `memo`, are not solved again; a
+        again). The window comes with its `BoundaryCertificate`, which a planner keeps for later
+        queries. Prefixes and suffixes proved feasible before, in `memo`, are not solved again; a
         single polytope is feasible from x0 (to xf) by the graph's boundary edges, so the scan starts
         at two."""
         walk = [int(p) for p in walk]
