@@ -53,14 +53,14 @@ def test_check_plan_catches_a_broken_plan():
 
 
 def test_grid_entry_takes_a_query_set():
-    """A grid entry's queries {"kinds", "first"} expand to the committed queries of each system; bad
-    specs are refused."""
+    """A grid entry's queries {"kinds", "first"} expand to the committed queries of each system, in
+    order, one cell (process) per system holding one key per query; bad specs are refused."""
     grid = {"cells": [{"method": "sts", "systems": [3, 8], "queries": {"kinds": ["planted"], "first": 3}}]}
     cells = expand(grid)
-    assert len(cells) == 6
+    assert len(cells) == 2
     for sid in (3, 8):
         planted = [q for q in load_query_set(sid) if q["kind"] == "planted"][:3]
-        got = [(c.key.x0, c.key.xf) for c in cells if c.key.system == sid]
+        got = [(k.x0, k.xf) for c in cells if c.key.system == sid for k in c.keys]
         assert got == [(tuple(q["x0"]), tuple(q["xf"])) for q in planted]
     for bad in ({"kinds": ["easy"]}, {"first": 0}, {"order": 1}):
         with pytest.raises(InputError):

@@ -169,9 +169,10 @@ def test_two_concurrent_quick_runs_share_the_work(tmp_path):
     outs = [p.communicate(timeout=600) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     cells = expand(load_grid("quick"))
+    keys = {(k, c.repeat) for c in cells for k in c.keys}  # a query-set cell records each of its queries
     recs = read_records(work)
-    assert len(recs) == len(cells) == len({(r.key, r.repeat) for r in recs})
-    assert {(c.key, c.repeat) for c in cells} == {(r.key, r.repeat) for r in recs}
+    assert len(recs) == len(keys) == len({(r.key, r.repeat) for r in recs})
+    assert keys == {(r.key, r.repeat) for r in recs}
     ran = [int(o.split("run-all: ")[1].split(" cells run")[0]) for o, _ in outs]
     assert sum(ran) == len(cells) and min(ran) > 0  # each did part of the work, nothing twice
     assert not list((work / "leases").glob("*.lease"))
