@@ -48,6 +48,8 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             _md(tables["reference"]), "", "**Branch-and-bound rules**", "", _md(tables["bnb_rules"]), "",
             "**Sequence-then-solve: what conflict learning earns** (k: LP-checked candidates; LPs: all, "
             "conflict LPs included)", "", _md(tables["sts_learning"]), "",
+            "**The query sets, every configuration over every query** (cold; ranked within its track)", "",
+            _md(tables["query_sets"]), "",
             "**Replanning: one planner across each system's query set** (cold: each query alone; warm: the set "
             "in order through one planner that keeps its nogoods)", "", _md(tables["replanning"]), "",
             "**The libraries on the same queries**", "", _md(tables["decompositions"]), "",

@@ -25,6 +25,15 @@ from .records import ROOT, STATUS_MEANING, Results, summarise
 from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
 
 SHIFT_MS = 1.0
+# The question a method answers. "first plan": any admissible plan (sts returns the first admissible
+# walk in its heuristic's order); "minimal horizon": a plan of the fewest segments, proved minimal by
+# the exhausted shorter horizons (the MILP sweeps, bnb). No table ranks methods of different tracks.
+FIRST_PLAN, MINIMAL = "first plan", "minimal horizon"
+TRACKS = {"sts": FIRST_PLAN}
+
+
+def track(method: str) -> str:
+    return TRACKS.get(method, MINIMAL)
 # The paper's Table II (system, l_max) -> (t_solve ms, k, lT s) and Table III (l_max = 1).
 PAPER_TABLE_II = {
     (1, 9): (454.718, 498, 3), (1, 300): (22.038, 23, 3), (2, 9): (147.198, 262, 2.5), (2, 300): (15.346, 27, 2.5),
@@ -204,22 +213,38 @@ def table_formulations(cells: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]
         return f, f
     rows = []
     for _, r in f.sort_values(["system", "label"]).iterrows():
-        rows.append({"W #": int(r.system), "method": r.label, "status": r.status, "l": _fmt(r.l, 0),
+        rows.append({"W #": int(r.system), "track": track(r.method), "method": r.label, "status": r.status,
+                     "l": _fmt(r.l, 0),
                      "lT (s)": _fmt(r.lT, 1), "t_solve (ms) [IQR]": _time(r),
                      "per horizon (ms)": r.per_horizon_ms if r.method != "sts" else "",
                      "nodes": _fmt(r.nodes, 0), "LPs": _fmt(r.lps, 0),
                      "rows x cols (binaries)": f"{_fmt(r.rows, 0)} x {_fmt(r.cols, 0)} ({_fmt(r.binaries, 0)})"
                      if pd.notna(r.binaries) else "", "build (ms)": _fmt(r.t_build_ms, 1)})
     detail = pd.DataFrame(rows)
-    summary = []
-    for label, grp in f.groupby("label"):
-        summary.append({"method": label, "solved": int(grp.solved.sum()), "cells": len(grp),
-                        "shifted geomean t_solve (ms)": shifted_geomean(grp.t_eff_ms)})
-    summary = pd.DataFrame(summary).sort_values("shifted geomean t_solve (ms)")
-    best = summary["shifted geomean t_solve (ms)"].min()
-    summary["ratio to fastest"] = (summary["shifted geomean t_solve (ms)"] / best).map(lambda x: f"{x:.1f}")
-    summary["shifted geomean t_solve (ms)"] = summary["shifted geomean t_solve (ms)"].map(lambda x: f"{x:.2f}")
-    return detail, summary
+    return detail, _ranked([(label, grp) for label, grp in f.groupby("label")], "cells")
+
+
+def _ranked(groups, unit: str) -> pd.DataFrame:
+    """(label, cells) groups ranked by the shifted geometric mean of t_eff within each track: solved,
+    count, the mean and the ratio to the fastest of the same track (tracks are never ranked together)."""
+    rows = [{"track": track(grp.method.iloc[0]), "method": label, "solved": int(grp.solved.sum()), unit: len(grp),
+             "shifted geomean t_solve (ms)": shifted_geomean(grp.t_eff_ms)} for label, grp in groups]
+    if not rows:
+        return pd.DataFrame()
+    out = pd.DataFrame(rows).sort_values(["track", "shifted geomean t_solve (ms)"])
+    best = out.groupby("track")["shifted geomean t_solve (ms)"].transform("min")
+    out["ratio to fastest in track"] = (out["shifted geomean t_solve (ms)"] / best).map(lambda x: f"{x:.1f}")
+    out["shifted geomean t_solve (ms)"] = out["shifted geomean t_solve (ms)"].map(lambda x: f"{x:.2f}")
+    return out
+
+
+def table_query_sets(cells: pd.DataFrame) -> pd.DataFrame:
+    """Every method configuration answered cold on the query sets, all systems together, ranked within
+    its track: queries solved, and the shifted geometric mean of t_eff over every query of every set."""
+    qs = cells[cells.in_set & (cells.planner == "cold")]
+    groups = [(f"{label} [{variant}] @{role}" if role != "default" else f"{label} [{variant}]", grp)
+              for (label, variant, role), grp in qs.groupby(["label", "variant_label", "library_role"])]
+    return _ranked(groups, "queries")
 
 
 def table_horizons(cells: pd.DataFrame) -> pd.DataFrame:
@@ -295,8 +320,9 @@ def table_sts_learning(cells: pd.DataFrame) -> pd.DataFrame:
     t_solve, nogoods learned, walks pruned at extension and complete candidates skipped."""
     c = _default(cells)
     sts = c[(c.method == "sts") & ~c.precondition]
-    learn = sts.options.map(lambda o: bool(o.get("learn")))
-    general = sts.options.map(lambda o: bool(o.get("generalise")))
+    # astype(bool): on no rows, map gives an object Series, which pandas would take as column labels
+    learn = sts.options.map(lambda o: bool(o.get("learn"))).astype(bool)
+    general = sts.options.map(lambda o: bool(o.get("generalise"))).astype(bool)
     rows = []
     for _, on in sts[learn].sort_values(["system", "lmax", "variant_label"]).iterrows():
         off = sts[(sts.system == on.system) & (sts.lmax == on.lmax) & ~learn]
@@ -403,6 +429,7 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "support_rows": table_support_rows(cells), "reference": table_reference(cells),
             "effort": table_effort(cells), "bnb_rules": table_bnb_rules(cells),
             "sts_learning": table_sts_learning(cells), "replanning": table_replanning(every),
+            "query_sets": table_query_sets(every),
             "decompositions": table_decompositions(cells)}
 
 
@@ -416,7 +443,9 @@ SECTIONS = (
     ("precondition", "The runtime pre-condition (paper Sec. IV-A), beside the paper's configuration", ""),
     ("formulations", "Formulations on the same libraries",
      f"Shifted geometric mean over the systems with a {SHIFT_MS:g} ms shift; an unsolved cell counts at its time "
-     "limit. sts is the paper's configuration (l_max 9)."),
+     "limit. sts is the paper's configuration (l_max 9). Methods are ranked within their track only: sts answers "
+     "`first plan` (the first admissible walk in its heuristic's order, of any length), the MILP sweeps and bnb "
+     "`minimal horizon` (a plan of the fewest segments, proved by exhausting the shorter horizons)."),
     ("horizons", "Horizons: proved minimal l (MILPs, bnb) against the l sts found", ""),
     ("support_rows", "Big-M: what the support rows earn",
      "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si for d in "
@@ -435,6 +464,10 @@ SECTIONS = (
      "containing one is generated or checked; `generalise`: each also tried without its boundary rows (a nogood "
      "for every query). k counts LP-checked candidates as the paper's k does; `LPs` counts every LP solved, the "
      "conflict LPs included. `same plan`: the first admissible walk is the same, as it must be."),
+    ("query_sets", "The query sets: every configuration over every query, ranked within its track",
+     "Cold cells only (each query alone on a fresh planner), the eight systems' committed query sets together "
+     "(`results/queries/`); an unsolved query counts at its time limit in the shifted geometric mean "
+     f"(shift {SHIFT_MS:g} ms). Track `first plan`: any admissible plan; `minimal horizon`: proved minimal."),
     ("replanning", "Replanning: one planner across a query set",
      "Each system's committed query set (`results/queries/`: the swing-up, planted queries with a known plan "
      "on W_d, random pairs) answered cold, each query alone on a fresh planner (compiled, graph built, nothing "
@@ -554,31 +587,49 @@ def plot_phase(cells: pd.DataFrame, facts: dict[int, dict | None], out_dir: Path
     return paths
 
 
+def _profile(ax, t: pd.DataFrame, solved: pd.DataFrame, what: str) -> None:
+    """Dolan-More curves on ax: for each column, the fraction of rows (instances) it solves within tau
+    times the best time of that row."""
+    ratios = t.where(solved).div(t.where(solved).min(axis=1), axis=0)
+    taus = np.logspace(0, 5, 300)
+    for label in ratios.columns:
+        r = ratios[label].to_numpy(dtype=float)
+        ax.step(taus, [(r <= tau).mean() for tau in taus], where="post", label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("tau (time / best time on that instance)")
+    ax.set_ylabel(f"fraction of {what} solved")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=7, loc="lower right")
+
+
 def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
-    """Dolan-More: fraction of systems a method solves within tau times the best method's time."""
+    """Dolan-More profiles, one panel per track: the minimal-horizon methods on the eight swing-ups
+    (default libraries), and the first-plan configurations over every query of the query sets (cold)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    f = formulation_cells(cells)
-    if f.empty:
+    f = formulation_cells(cells[~cells.in_set])
+    f = f[f.method.map(track) == MINIMAL]
+    q = cells[cells.in_set & (cells.planner == "cold") & (cells.method.map(track) == FIRST_PLAN)]
+    if f.empty and q.empty:
         return None
-    t = f.pivot_table(index="system", columns="label", values="t_eff_ms", aggfunc="first")
-    solved = f.pivot_table(index="system", columns="label", values="solved", aggfunc="first")
-    solved = solved.fillna(False).astype(bool)
-    ratios = t.where(solved).div(t.where(solved).min(axis=1), axis=0)
-    taus = np.logspace(0, 5, 300)
-    fig, ax = plt.subplots(figsize=(6.5, 4))
-    for label in ratios.columns:
-        r = ratios[label].to_numpy(dtype=float)
-        ax.step(taus, [(r <= tau).mean() for tau in taus], where="post", label=label)
-    ax.set_xscale("log")
-    ax.set_xlabel("tau (time / best time on that system)")
-    ax.set_ylabel("fraction of systems solved")
-    ax.set_ylim(0, 1.02)
-    ax.legend(fontsize=7, loc="lower right")
-    ax.set_title(f"Performance profile (Dolan-More), {len(t)} systems, default libraries", fontsize=10)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    if not f.empty:
+        t = f.pivot_table(index="system", columns="label", values="t_eff_ms", aggfunc="first")
+        solved = f.pivot_table(index="system", columns="label", values="solved", aggfunc="first")
+        _profile(axes[0], t, solved.fillna(False).astype(bool), "systems")
+        axes[0].set_title(f"minimal horizon: {len(t)} swing-ups, default libraries", fontsize=10)
+    if not q.empty:
+        q = q.assign(config=q.label + " [" + q.variant_label + "]" + np.where(q.library_role == "default", "",
+                                                                             " @" + q.library_role))
+        inst = ["system", "position"]
+        t = q.pivot_table(index=inst, columns="config", values="t_eff_ms", aggfunc="first")
+        solved = q.pivot_table(index=inst, columns="config", values="solved", aggfunc="first")
+        _profile(axes[1], t, solved.fillna(False).astype(bool), "queries")
+        axes[1].set_title(f"first plan: {len(t)} queries of the query sets (cold)", fontsize=10)
+    fig.suptitle("Performance profiles (Dolan-More), each track apart", fontsize=11)
     return _save(fig, out_dir / "performance-profile.png")
 
 
@@ -625,8 +676,8 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
         parts += _section(title, note, t[key])
         if key == "formulations":
             parts += [_md(t["formulations_detail"]), ""]
-    tr, ph, pp = plot_trajectories(cells, plots), plot_phase(cells, facts, plots), plot_performance_profile(cells,
-                                                                                                           plots)
+    tr, ph = plot_trajectories(cells, plots), plot_phase(cells, facts, plots)
+    pp = plot_performance_profile(every, plots)
     parts += ["## Plots\n"]
     if pp:
         parts += [f"![performance profile](plots/{pp.name})\n"]

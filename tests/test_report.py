@@ -12,7 +12,8 @@ from paamp_bench.fsutil import atomic_write
 from paamp_bench.harness import failure_result, variant
 from paamp_bench.library import default_library_path, load_library
 from paamp_bench.records import Record, Result, Results
-from paamp_bench.report import cell_table, table_formulations, table_ii, write_report
+from paamp_bench.report import (cell_table, table_formulations, table_ii, table_query_sets, table_replanning,
+                                 tables, write_report)
 from paamp_bench.runner import ProvenanceOf, expand
 
 GRID = {"repeats": {"sts": 3, "*": 1}, "time_limit": {"sts": 60, "bnb": 120, "*": 60},
@@ -67,8 +68,13 @@ def test_unsolved_repeats_count_at_their_limit(handmade):
     assert got["sts(lmax=9)"] == (1, pytest.approx(_sgm(4, 12), abs=0.01))
     assert got["bnb"] == (1, pytest.approx(_sgm(0.5, 120_000), abs=0.01))
     assert got["bigm-highs"] == (1, pytest.approx(_sgm(1000, 60_000), abs=0.01))
-    # bnb's one solved cell is the fastest of all, but its crashed cell counts at 120 s: it is not ranked first
+    # ranked within the track only: sts (first plan) is alone in its track; bnb's crashed cell counts at
+    # 120 s, and it is still the faster of the two minimal-horizon methods
+    assert list(summary["track"]) == ["first plan", "minimal horizon", "minimal horizon"]
     assert list(summary["method"]) == ["sts(lmax=9)", "bnb", "bigm-highs"]
+    ratio = dict(zip(summary["method"], summary["ratio to fastest in track"]))
+    assert ratio["sts(lmax=9)"] == ratio["bnb"] == "1.0"
+    assert float(ratio["bigm-highs"]) == pytest.approx(_sgm(1000, 60_000) / _sgm(0.5, 120_000), abs=0.06)
 
 
 def test_table_ii_reports_median_and_spread(handmade):
@@ -132,3 +138,40 @@ def test_bad_results_are_exit_2_and_leave_nothing(command, content, tmp_path, ca
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and "internal error" not in err
     assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def test_query_set_tables_from_handmade_records(tmp_path):
+    """Three queries of system 3's set, cold and warm, with set times: the query-set table's shifted
+    geometric mean (a timeout at its limit), the replanning table's medians, ratio and answer check
+    (one warm answer made to differ is counted), and no query-set cell in the swing-up tables."""
+    grid = {"time_limit": {"*": 10}, "cells": [
+        {"method": "sts", "systems": [3], "queries": {"first": 3}},
+        {"method": "sts", "systems": [3], "queries": {"first": 3}, "planner": "warm"}]}
+    cold, warm = expand(grid)
+    prov = ProvenanceOf()
+    lib = load_library(default_library_path(3), 3)
+    times = {("cold", 0): 40.0, ("cold", 1): 10.0, ("cold", 2): "timeout",
+             ("warm", 0): 20.0, ("warm", 1): 5.0, ("warm", 2): "timeout"}
+    folder = tmp_path / "records"
+    folder.mkdir()
+    for key in cold.keys + warm.keys:
+        what = times[(key.planner, key.position)]
+        if isinstance(what, str):
+            result = failure_result(key, what, "time limit")
+        else:
+            result = get_method("sts").run(Problem(lib, key.x0, key.xf, options=key.options))
+            result.t_solve_ms = what
+            if key.planner == "warm" and key.position == 1:
+                result.sequence = list(reversed(result.sequence)) + [0]  # an answer that differs
+        rec = Record(key, 0, prov(key), result, 0.5, 1.0, 0, variant(key))
+        atomic_write(folder / rec.file_name, json.dumps(rec.to_json()))
+    cells = cell_table(Results.load(folder).frame)
+    q = table_query_sets(cells).iloc[0]
+    assert (q["track"], q["solved"], q["queries"]) == ("first plan", 2, 3)
+    assert float(q["shifted geomean t_solve (ms)"]) == pytest.approx(_sgm(40, 10, 10_000), abs=0.01)
+    r = table_replanning(cells).iloc[0]
+    assert r["same answer"] == "2/3" and r["queries"] == 3
+    assert float(r["median t cold (ms)"]) == 40.0 and float(r["median t warm (ms)"]) == 20.0
+    assert float(r["warm/cold"]) == 0.5
+    every = tables(cells)
+    assert every["formulations_detail"].empty and every["ii"].empty  # never in the swing-up tables
