@@ -291,8 +291,26 @@ def cmd_queries(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import export_instance
+    from .export import export_instance, export_set
 
+    if args.set:
+        methods = args.methods or ([args.method] if args.method else None)
+        if not methods:
+            raise InputError("export --set needs --methods (comma-separated) or --method")
+        if any(m != "sts" for m in methods) and not (args.horizons or args.horizon):
+            raise InputError("export --set with a MILP method needs --horizons L1,L2,... (or --horizon L)")
+        index = export_set(Path(args.set), args.systems or ([args.system] if args.system else sorted(SYSTEMS)),
+                           methods, args.horizons or ([args.horizon] if args.horizon else []), args.format,
+                           args.kinds.split(",") if args.kinds else None, args.first, _options(args),
+                           progress=lambda e: print(f"system {e['system']} query {e['query']} {e['method']}"
+                                                    f"{'' if e.get('horizon') is None else ' l=' + str(e['horizon'])}"
+                                                    f": {e['file'] or e['note']}", flush=True))
+        written = sum(1 for e in index if e["file"])
+        print(f"{written} instances ({len(index) - written} not written: sts found no plan) -> {args.set} "
+              "(index.json, index.csv)")
+        return 0
+    if not (args.system and args.method and args.out):
+        raise InputError("export needs --system, --method and --out (or --set DIR for a whole instance set)")
     manifest = export_instance(_load(args), args.method, args.horizon, args.x0, args.xf, args.format,
                                Path(args.out), _options(args))
     print(f"{manifest['kind']} of {manifest['method']} on system {args.system}, l = {manifest['horizon']}: "
@@ -527,12 +545,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--time-limit", type=_finite_float("--time-limit"), default=10.0, help="seconds per query")
     s.add_argument("--json", action="store_true", help="one JSON row per query instead of lines")
 
-    s = command("export", "write the exact model a method solves (MPS or LP) with a JSON manifest", cmd_export)
-    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
-    s.add_argument("--method", required=True, help="a builder MILP (bigm-highs, hull-scip, ...) or sts")
+    s = command("export", "write the exact model a method solves (MPS or LP) with a JSON manifest; with --set, "
+                          "a whole instance collection over the query sets", cmd_export)
+    s.add_argument("--system", type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--method", help="a builder MILP (bigm-highs, hull-scip, ...) or sts")
     s.add_argument("--horizon", type=_positive_int("--horizon"), help="segments l (MILPs; sts uses its plan's)")
     s.add_argument("--format", default="mps", choices=["mps", "lp"], help="file format")
-    s.add_argument("--out", required=True, help="output file (the format's suffix is added if missing)")
+    s.add_argument("--out", help="output file (the format's suffix is added if missing)")
+    s.add_argument("--set", metavar="DIR", help="write an instance set into DIR: every system (--systems), query "
+                                               "of its query set (--kinds, --first), method (--methods) and "
+                                               "horizon (--horizons), with index.json and index.csv")
+    s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")],
+                   help="with --set: systems, comma-separated (default: all eight)")
+    s.add_argument("--methods", type=lambda t: t.split(","), help="with --set: methods, comma-separated")
+    s.add_argument("--horizons", type=lambda t: [int(x) for x in t.split(",")],
+                   help="with --set: horizons of the MILP instances, comma-separated")
+    s.add_argument("--kinds", help="with --set: query kinds, comma-separated (default: all)")
+    s.add_argument("--first", type=_positive_int("--first"), help="with --set: the first N queries of those kinds")
     _query_args(s)
     s.add_argument("--option", action="append", metavar="KEY=VALUE", help="method option (JSON value); repeatable")
 

@@ -97,3 +97,52 @@ def export_instance(library, method_name: str, horizon: int | None, x0, xf, fmt:
         manifest["sequence"] = model.info.get("sequence")
     atomic_write(path.with_name(path.name + ".json"), json.dumps(manifest, indent=1) + "\n")
     return manifest
+
+
+def export_set(out_dir: Path, systems: list[int], methods: list[str], horizons: list[int], fmt: str,
+               kinds: list[str] | None = None, first: int | None = None, options: dict | None = None,
+               progress=None) -> list[dict]:
+    """A whole instance collection (MIPLIB-style): for every system, query of its committed query set
+    (those kinds, the first N) and method, the exact model (a MILP at each horizon; for sts the
+    fixed-sequence LP of the sequence it finds), with its manifest, plus `index.json` and `index.csv`
+    listing them all. A query sts finds no plan for is listed with the reason and no file."""
+    import pandas as pd
+
+    from .library import default_library_path, load_library
+    from .queries import load_query_set
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--set {out_dir}: is a file; an instance set is a folder")
+    if not out_dir.parent.is_dir():
+        raise InputError(f"--set {out_dir}: its folder {out_dir.parent} does not exist")
+    if any(h < 1 for h in horizons):
+        raise InputError(f"--horizons must be positive numbers of segments, got {horizons}")
+    out_dir.mkdir(exist_ok=True)
+    kinds = kinds or ["swing-up", "planted", "random"]
+    index = []
+    for sid in systems:
+        lib = load_library(default_library_path(sid), sid)
+        queries = [q for q in load_query_set(sid) if q["kind"] in kinds][:first]
+        for q in queries:
+            for method in methods:
+                for l in ([None] if method == "sts" else horizons):
+                    name = f"s{sid}-q{q['id']:03d}-{method}" + ("" if l is None else f"-l{l}")
+                    entry = {"system": sid, "query": q["id"], "query_kind": q["kind"], "method": method,
+                             "planted_l": q.get("planted_l")}
+                    try:
+                        manifest = export_instance(lib, method, l, q["x0"], q["xf"], fmt, out_dir / name, options)
+                    except InputError as exc:
+                        if method != "sts" or "found no sequence" not in str(exc):
+                            raise
+                        entry.update(file=None, note=str(exc))
+                    else:
+                        entry.update({k: manifest[k] for k in ("file", "kind", "horizon", "rows", "binaries",
+                                                               "known_answer", "library_sha256")},
+                                     columns=manifest["columns"]["total"])
+                    index.append(entry)
+                    if progress is not None:
+                        progress(entry)
+    atomic_write(out_dir / "index.json", json.dumps({"format": fmt, "instances": index}, indent=1) + "\n")
+    atomic_write(out_dir / "index.csv", pd.DataFrame(index).to_csv(index=False))
+    return index

@@ -59,3 +59,43 @@ def test_bad_export_requests_are_exit_2(args, needle, tmp_path, capsys):
     assert main(["export", "--system", "8", "--out", str(tmp_path / "x"), *args]) == 2
     assert needle in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_export_set_writes_an_indexed_collection_that_reads_back(libraries, tmp_path):
+    """export --set over system 8's first six queries: every instance is in the index with a manifest;
+    each MILP read back by highspy is infeasible below bnb's proved minimal horizon of that query and
+    feasible at it, with a plan that verifies; each sts sequence LP solves to a plan that verifies."""
+    from formulations import Problem, get_method
+    from paamp_bench.queries import load_query_set
+
+    lib = libraries[8]
+    out = tmp_path / "set"
+    assert main(["export", "--set", str(out), "--systems", "8", "--methods", "bigm-graph-highs,sts",
+                 "--horizons", "2", "--first", "6"]) == 0
+    index = json.loads((out / "index.json").read_text())["instances"]
+    assert len(index) == 6 * 2 and (out / "index.csv").is_file()
+    queries = {q["id"]: q for q in load_query_set(8)[:6]}
+    cases = []
+    for entry in index:
+        q = queries[entry["query"]]
+        manifest = json.loads((out / (entry["file"] + ".json")).read_text())
+        assert manifest["library_sha256"] == lib.sha256 and manifest["x0"] == q["x0"]
+        h = _solve_file(out / entry["file"])
+        l = manifest["horizon"]
+        if entry["method"] == "sts":
+            assert h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+        else:
+            best = get_method("bnb").run(Problem(lib, q["x0"], q["xf"])).l
+            cases.append("below" if l < best else "at" if l == best else "above")
+            if l < best:
+                assert h.getModelStatus() == highspy.HighsModelStatus.kInfeasible
+                continue
+            if l > best:
+                continue  # a plan of exactly l segments may or may not exist
+            assert h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+        x = np.asarray(h.getSolution().col_value)
+        W = x[: l * lib.n].reshape(l, lib.n)
+        seq = manifest.get("sequence") or x[manifest["columns"]["z"][0]: manifest["columns"]["z"][1]].reshape(
+            l, lib.m).argmax(axis=1)
+        assert verify_plan(lib, q["x0"], q["xf"], seq, W).ok
+    assert "below" in cases and "at" in cases  # both answers are checked
