@@ -16,7 +16,7 @@ from paamp_bench.errors import InputError
 from paamp_bench.lp import chebyshev_ball, new_highs, pass_arrays
 
 EXACT = ["bigm-highs", "hull-highs", "bigm-graph-highs", "hull-graph-highs", "bigm-scip", "hull-scip",
-         "bigm-ortools-highs", "gdp-bigm-highs", "gdp-hull-highs", "bnb"]
+         "bigm-ortools-highs", "gdp-bigm-highs", "gdp-hull-highs", "bnb", "external"]
 
 
 def problem(case, **kw):

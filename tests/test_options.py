@@ -12,8 +12,8 @@ def _bad_values(option):
     """Values of the wrong type or out of range for this option (all JSON, as --option takes them)."""
     if option.type == "bool":
         return ['"no"', '"off"', "1", "0", "null", "2"]
-    if option.type == "str":
-        return ["3", "true", '"bogus-choice"']
+    if option.type == "str":  # a free string (a command line) has no ill-typed string value
+        return ["3", "true"] + (['"bogus-choice"'] if option.choices else [])
     bad = ['"3"', "true", "null", "[1]"]
     if option.type == "int":
         bad.append("1.5")
