@@ -322,10 +322,13 @@ def cmd_export(args) -> int:
 def cmd_run_all(args) -> int:
     import time
 
-    from .runner import expand, load_grid, run_grid
+    from .runner import expand, load_grid, merge_cells, run_grid
 
-    grid = load_grid("quick" if args.quick else args.grid)
-    cells = expand(grid, args.systems, args.methods, args.repeats, args.time_limit)
+    if args.extended and (args.quick or args.grid != "paper"):
+        raise InputError("--extended adds grids/extended.json to the main grid: it takes neither --quick nor --grid")
+    names = ["quick"] if args.quick else [args.grid] + (["extended"] if args.extended else [])
+    cells = merge_cells(*(expand(load_grid(n), args.systems, args.methods, args.repeats, args.time_limit)
+                          for n in names))
     location = _records(args)
     t0 = time.perf_counter()
     counts = run_grid(cells, location, workers=args.workers, scheduler=args.scheduler, fresh=args.fresh)
@@ -569,6 +572,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", default="paper",
                    help="a grid name (grids/NAME.json: paper, quick) or a JSON grid file")
     s.add_argument("--quick", action="store_true", help="the small CI grid (same as --grid quick)")
+    s.add_argument("--extended", action="store_true",
+                   help="the main grid and grids/extended.json: every other backend, variant, library and "
+                        "ablation, and more repeats (hours; resumable, and made for --scheduler)")
     s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")],
                    help="only these systems, comma-separated (e.g. 3,8)")
     s.add_argument("--methods", type=lambda t: t.split(","), help="only these methods, comma-separated")

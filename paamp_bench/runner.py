@@ -162,6 +162,18 @@ def expand(grid: dict, systems: list[int] | None = None, methods: list[str] | No
     return cells
 
 
+def merge_cells(*cell_lists: list[Cell]) -> list[Cell]:
+    """The cells of several grids in order, each (keys, repeat) once: tiers share their common cells."""
+    seen, out = set(), []
+    for cells in cell_lists:
+        for cell in cells:
+            ident = (tuple(k.digest for k in cell.keys), cell.repeat)
+            if ident not in seen:
+                seen.add(ident)
+                out.append(cell)
+    return out
+
+
 def _query_keys(sid: int, method: str, options: dict, queries: list, limit: float, role: str, planner: str,
                 query_set: bool) -> list[CellKey]:
     """One key per query. A query set's keys carry its digest (of the ordered query list) and each
