@@ -50,6 +50,8 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             "conflict LPs included)", "", _md(tables["sts_learning"]), "",
             "**The query sets, every configuration over every query** (cold; ranked within its track)", "",
             _md(tables["query_sets"]), "",
+            "**First plan against minimal horizon on the query sets** (sts's l against bnb's proved l*)", "",
+            _md(tables["first_plan_length"]), "",
             "**Replanning: one planner across each system's query set** (cold: each query alone; warm: the set "
             "in order through one planner that keeps its nogoods)", "", _md(tables["replanning"]), "",
             "**The libraries on the same queries**", "", _md(tables["decompositions"]), "",

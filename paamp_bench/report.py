@@ -372,6 +372,25 @@ def table_replanning(cells: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def table_first_plan_length(cells: pd.DataFrame) -> pd.DataFrame:
+    """Per system: on the queries of its set that both sts (l_max 9, cold) and bnb (cold) answer, how long
+    sts's first admissible plan is against bnb's proved minimal horizon l*: queries where l = l*, the
+    mean and largest excess l - l* (the price of the first-plan track's question)."""
+    qs = cells[cells.in_set & (cells.planner == "cold") & (cells.variant_label == "default")]
+    rows = []
+    for (sid, role), g in qs.groupby(["system", "library_role"]):
+        sts = g[(g.method == "sts") & g.solved].set_index("position")
+        bnb = g[(g.method == "bnb") & g.solved].set_index("position")
+        both = sts.index.intersection(bnb.index)
+        if not len(both):
+            continue
+        excess = sts.loc[both, "l"].astype(int) - bnb.loc[both, "l"].astype(int)
+        rows.append({"W #": int(sid), "library": role, "queries both solved": len(both),
+                     "sts l = proved l*": int((excess == 0).sum()), "mean l - l*": _fmt(excess.mean(), 2),
+                     "max l - l*": int(excess.max()), "below l* (must be 0)": int((excess < 0).sum())})
+    return pd.DataFrame(rows)
+
+
 def table_support_rows(cells: pd.DataFrame) -> pd.DataFrame:
     """Big-M with its aggregated support rows (default) beside the textbook big-M, same backend."""
     c = _default(cells)
@@ -429,7 +448,7 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "support_rows": table_support_rows(cells), "reference": table_reference(cells),
             "effort": table_effort(cells), "bnb_rules": table_bnb_rules(cells),
             "sts_learning": table_sts_learning(cells), "replanning": table_replanning(every),
-            "query_sets": table_query_sets(every),
+            "query_sets": table_query_sets(every), "first_plan_length": table_first_plan_length(every),
             "decompositions": table_decompositions(cells)}
 
 
@@ -468,6 +487,10 @@ SECTIONS = (
      "Cold cells only (each query alone on a fresh planner), the eight systems' committed query sets together "
      "(`results/queries/`); an unsolved query counts at its time limit in the shifted geometric mean "
      f"(shift {SHIFT_MS:g} ms). Track `first plan`: any admissible plan; `minimal horizon`: proved minimal."),
+    ("first_plan_length", "First plan against minimal horizon on the query sets",
+     "sts (l_max 9) returns the first admissible walk in its heuristic's order; bnb proves the minimal horizon "
+     "l*. On the queries both answer (cold), how often the first plan is already minimal and by how many "
+     "segments it is longer otherwise. A plan shorter than a proved l* would be a bug in one of them."),
     ("replanning", "Replanning: one planner across a query set",
      "Each system's committed query set (`results/queries/`: the swing-up, planted queries with a known plan "
      "on W_d, random pairs) answered cold, each query alone on a fresh planner (compiled, graph built, nothing "

@@ -146,32 +146,44 @@ def test_query_set_tables_from_handmade_records(tmp_path):
     (one warm answer made to differ is counted), and no query-set cell in the swing-up tables."""
     grid = {"time_limit": {"*": 10}, "cells": [
         {"method": "sts", "systems": [3], "queries": {"first": 3}},
-        {"method": "sts", "systems": [3], "queries": {"first": 3}, "planner": "warm"}]}
-    cold, warm = expand(grid)
+        {"method": "sts", "systems": [3], "queries": {"first": 3}, "planner": "warm"},
+        {"method": "bnb", "systems": [3], "queries": {"first": 3}}]}
+    cold, warm, bnb = expand(grid)
     prov = ProvenanceOf()
     lib = load_library(default_library_path(3), 3)
     times = {("cold", 0): 40.0, ("cold", 1): 10.0, ("cold", 2): "timeout",
              ("warm", 0): 20.0, ("warm", 1): 5.0, ("warm", 2): "timeout"}
     folder = tmp_path / "records"
     folder.mkdir()
-    for key in cold.keys + warm.keys:
+    sts_l = {}
+    for key in cold.keys + warm.keys + bnb.keys:
+        if key.method == "bnb":  # proved l*: equal to sts's l on query 0, one shorter on query 1
+            result = failure_result(key, "solved" if key.position in sts_l else "timeout", "")
+            if key.position in sts_l:
+                result.l, result.t_solve_ms = sts_l[key.position] - key.position, 1.0
+            rec = Record(key, 0, prov(key), result, 0.5, 1.0, 0, variant(key))
+            atomic_write(folder / rec.file_name, json.dumps(rec.to_json()))
+            continue
         what = times[(key.planner, key.position)]
         if isinstance(what, str):
             result = failure_result(key, what, "time limit")
         else:
             result = get_method("sts").run(Problem(lib, key.x0, key.xf, options=key.options))
             result.t_solve_ms = what
+            sts_l[key.position] = result.l
             if key.planner == "warm" and key.position == 1:
                 result.sequence = list(reversed(result.sequence)) + [0]  # an answer that differs
         rec = Record(key, 0, prov(key), result, 0.5, 1.0, 0, variant(key))
         atomic_write(folder / rec.file_name, json.dumps(rec.to_json()))
     cells = cell_table(Results.load(folder).frame)
-    q = table_query_sets(cells).iloc[0]
-    assert (q["track"], q["solved"], q["queries"]) == ("first plan", 2, 3)
+    q = table_query_sets(cells).set_index("track").loc["first plan"]
+    assert (q["solved"], q["queries"]) == (2, 3)
     assert float(q["shifted geomean t_solve (ms)"]) == pytest.approx(_sgm(40, 10, 10_000), abs=0.01)
     r = table_replanning(cells).iloc[0]
     assert r["same answer"] == "2/3" and r["queries"] == 3
     assert float(r["median t cold (ms)"]) == 40.0 and float(r["median t warm (ms)"]) == 20.0
     assert float(r["warm/cold"]) == 0.5
+    gap = tables(cells)["first_plan_length"].iloc[0]  # queries 0 and 1 solved by both
+    assert (gap["queries both solved"], gap["sts l = proved l*"], gap["max l - l*"]) == (2, 1, 1)
     every = tables(cells)
     assert every["formulations_detail"].empty and every["ii"].empty  # never in the swing-up tables
