@@ -57,9 +57,11 @@ def command_arguments(template: str, **fields) -> list[str]:
 def read_highs_solution(text: str, ncol: int) -> tuple[str, np.ndarray | None]:
     """(status, x) from a HiGHS solution file: status feasible (a primal solution is stored), infeasible
     (model status Infeasible), timeout (no solution, time limit) or error."""
-    lines = text.splitlines()
-    status = lines[lines.index("Model status") + 1].strip() if "Model status" in lines else ""
-    if "# Primal solution values" in lines and "# Columns " + str(ncol) in lines:
+    lines = [line.strip() for line in text.splitlines()]
+    status = lines[lines.index("Model status") + 1] if "Model status" in lines else ""
+    primal = lines.index("# Primal solution values") if "# Primal solution values" in lines else -1
+    stored = lines[primal + 1] if 0 <= primal < len(lines) - 1 else "None"
+    if stored == "Feasible" and "# Columns " + str(ncol) in lines:  # a stored point that is not feasible is not a plan
         start = lines.index("# Columns " + str(ncol)) + 1
         x = np.array([float(line.split()[-1]) for line in lines[start:start + ncol]])
         return "feasible", x
@@ -122,19 +124,26 @@ class ExternalMilp(MilpFormulation):
                                      time_limit=f"{time_limit:.3f}", python=sys.executable)
             sc = Stopwatch()
             try:
-                done = subprocess.run(args, capture_output=True, text=True, timeout=time_limit + 10.0,
-                                      env={**os.environ, "PYTHONPATH": _package_path()})
+                done = subprocess.run(args, capture_output=True, text=True, errors="replace",
+                                      timeout=time_limit + 10.0, env={**os.environ, "PYTHONPATH": _package_path()})
             except FileNotFoundError:
                 return HorizonOutcome("error", sc.ms, load_ms, message=f"solver binary not found: {args[0]}")
             except subprocess.TimeoutExpired:
                 return HorizonOutcome("timeout", sc.ms, load_ms, message="the solver ran past its time limit; killed")
+            except OSError as exc:  # not executable, and the like
+                return HorizonOutcome("error", sc.ms, load_ms, message=f"cannot run {args[0]}: {exc}")
             t = sc.ms
-            if done.returncode != 0:
+            # the highs binary exits with its run status: 1 (a warning) on a time limit, with the solution
+            # file written; any other non-zero exit, or 1 without a solution file, is a failure
+            if done.returncode != 0 and not (done.returncode == 1 and solution.is_file()):
                 tail = (done.stderr or done.stdout).strip().splitlines()[-1:] or ["no output"]
                 return HorizonOutcome("error", t, load_ms, message=f"exit code {done.returncode}: {tail[0]}")
             if not solution.is_file():
                 return HorizonOutcome("error", t, load_ms, message="the solver wrote no solution file")
-            text = solution.read_text()
+            try:
+                text = solution.read_text()
+            except (OSError, UnicodeDecodeError) as exc:
+                return HorizonOutcome("error", t, load_ms, message=f"unreadable solution file: {exc}")
             if opts["solution_format"] == "highs":
                 status, x = read_highs_solution(text, model.A.shape[1])
             else:

@@ -234,6 +234,9 @@ def _ranked(groups, unit: str) -> pd.DataFrame:
     out = pd.DataFrame(rows).sort_values(["track", "shifted geomean t_solve (ms)"])
     best = out.groupby("track")["shifted geomean t_solve (ms)"].transform("min")
     out["ratio to fastest in track"] = (out["shifted geomean t_solve (ms)"] / best).map(lambda x: f"{x:.1f}")
+    # a mean over fewer instances than the rest of its track is not comparable: say so beside it
+    most = out.groupby("track")[unit].transform("max")
+    out["note"] = np.where(out[unit] < most, f"fewer {unit} than its track: not comparable", "")
     out["shifted geomean t_solve (ms)"] = out["shifted geomean t_solve (ms)"].map(lambda x: f"{x:.2f}")
     return out
 
@@ -378,7 +381,7 @@ def table_first_plan_length(cells: pd.DataFrame) -> pd.DataFrame:
     mean and largest excess l - l* (the price of the first-plan track's question)."""
     qs = cells[cells.in_set & (cells.planner == "cold") & (cells.variant_label == "default")]
     rows = []
-    for (sid, role), g in qs.groupby(["system", "library_role"]):
+    for (sid, role, _), g in qs.groupby(["system", "library_role", "query_set"]):
         sts = g[(g.method == "sts") & g.solved].set_index("position")
         bnb = g[(g.method == "bnb") & g.solved].set_index("position")
         both = sts.index.intersection(bnb.index)
@@ -647,7 +650,7 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     if not q.empty:
         q = q.assign(config=q.label + " [" + q.variant_label + "]" + np.where(q.library_role == "default", "",
                                                                              " @" + q.library_role))
-        inst = ["system", "position"]
+        inst = ["system", "query_set", "position"]
         t = q.pivot_table(index=inst, columns="config", values="t_eff_ms", aggfunc="first")
         solved = q.pivot_table(index=inst, columns="config", values="solved", aggfunc="first")
         _profile(axes[1], t, solved.fillna(False).astype(bool), "queries")

@@ -149,6 +149,8 @@ def expand(grid: dict, systems: list[int] | None = None, methods: list[str] | No
             if sid not in SYSTEMS:
                 raise InputError(f"grid names unknown system {sid!r}")
             queries = _queries(entry, sid)
+            if not queries:
+                raise InputError(f"grid entry {entry!r}: no query for system {sid} (an empty query list or set)")
             if planner == "warm" and not isinstance(entry.get("queries"), dict):
                 raise InputError(f"grid entry {entry!r}: planner warm runs a query set: give queries as "
                                  '{"kinds": [...], "first": N}')

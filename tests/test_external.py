@@ -65,3 +65,24 @@ def test_solution_readers_on_the_solvers_own_files(tmp_path):
     status, x = read_scip_solution(scip, ["c0", "c1", "c2"])
     assert status == "feasible" and x.tolist() == [0.0, 1.0, 0.0]
     assert read_scip_solution("solution status: infeasible\nno solution available\n", ["c0"]) == ("infeasible", None)
+
+
+def test_exit_code_one_with_a_solution_file_is_read_as_the_file_says(libraries, query8):
+    """The highs binary exits with code 1 (its warning status) on a time limit, with the solution file
+    written: the file decides, not the code. Code 1 without a file stays an error."""
+    lib = libraries[8]
+    solver_then_1 = ("{python} -c \"import sys; from formulations.external import main; "
+                     "main(['{model}', '{solution}', '{time_limit}']); sys.exit(1)\"")
+    r = get_method("external").run(Problem(lib, query8["x0"], query8["xf"], time_limit=60,
+                                           options={"command": solver_then_1}))
+    assert r.status == "solved" and r.l == 2
+    bare_1 = "{python} -c \"import sys; sys.exit(1)\" {model}"
+    r = get_method("external").run(Problem(lib, query8["x0"], query8["xf"], time_limit=60,
+                                           options={"command": bare_1}))
+    assert r.status == "error" and "exit code 1" in r.message
+
+
+def test_a_stored_infeasible_point_is_not_a_plan():
+    text = ("Model status\nTime limit reached\n\n# Primal solution values\nInfeasible\nObjective 0\n"
+            "# Columns 2\nc0 1\nc1 0.5\n# Rows 0\n")
+    assert read_highs_solution(text, 2) == ("timeout", None)
