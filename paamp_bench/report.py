@@ -509,8 +509,9 @@ SECTIONS = (
     ("decompositions", "The libraries on the same queries",
      "`default` (method `ellipsoid-band`): IRIS's alternation of cut and maximum-volume inscribed ellipsoid "
      "with the cut made of band rows, at most four per sample, q-interval rows the exact oracle shows are not "
-     "needed removed, seeded where W_d is not yet covered (`paamp_bench/iris.py`); `paper`: the IRIS-NP sphere "
-     "variant (paper Sec. V-B), certified by band cuts; `certified-band`: built certified from the linear torque "
+     "needed removed, seeded where W_d is not yet covered (`paamp_bench/iris.py`); `paper`: the paper's IRIS-NP "
+     "(Sec. V-B) with maximum-volume inscribed ellipsoids, made sound by the exact oracle's cuts tangent to the "
+     "ellipsoid (band cuts where those do not converge); `certified-band`: built certified from the linear torque "
      "bounds around each seed; `iris`: IRIS with maximum-volume inscribed ellipsoids and exact separation in "
      "each sample's (q, qdd) plane; `continuous` (method `continuous-band`): band rows at 41 times with the "
      "margins that prove it for every t. Coverage is of the held-out reference sample; `proved` is the stored "
