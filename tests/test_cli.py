@@ -72,7 +72,7 @@ def test_every_flag_has_help():
     (["decompose", "--system", "8", "--out", "/nonexistent/dir/x.npz"], "does not exist"),
     (["decompose", "--system", "8", "--out", "lib.txt"], "ends in .npz"),
     (["run-all", "--quick", "--results", "/nonexistent/dir/records"], "does not exist"),
-    (["run-all", "--grid", "nope"], "named grids: paper, quick"),
+    (["run-all", "--grid", "nope"], "named grids: extended, paper, quick"),
     (["run-all", "--quick", "--time-limit", "-5"], "time limit (s) must be a positive number"),
     (["results", "--format", "parquet"], "needs --out"),
     (["frobnicate"], "invalid choice"),
