@@ -84,8 +84,10 @@ def calibration_ms(repeats: int = 41) -> float:
 
 
 # ---- one cell -------------------------------------------------------------------------------------
-def run_cell(cell: Cell) -> tuple[list[dict], float]:
-    """Run one cell in this process: (each query's result JSON, wall seconds). The child side.
+def run_cell(cell: Cell, emit=None) -> tuple[list[dict], float]:
+    """Run one cell in this process: (each query's result JSON, wall seconds). The child side;
+    `emit(i, result_json)` is called as each query's answer is ready (the child streams them, so a
+    crash or a kill later in a query set loses none of the answers already given).
 
     Every query is answered by a planner that starts cold: compiled, warmed up untimed on another
     query (x0 to x0) and made to forget what that taught it. A warm cell's queries then go in order
@@ -104,6 +106,8 @@ def run_cell(cell: Cell) -> tuple[list[dict], float]:
         if planner is None or not warm:
             planner = _cold_planner(lib, k, cell.warmup)
         results.append(planner.plan(k.x0, k.xf, time_limit=k.time_limit, remember=warm).to_json())
+        if emit is not None:
+            emit(len(results) - 1, results[-1])
     return results, time.perf_counter() - t0
 
 
@@ -138,7 +142,8 @@ def _die_with_parent() -> None:
 def _child(cell: Cell, conn) -> None:
     _die_with_parent()
     try:
-        conn.send(("ok", run_cell(cell)))
+        _, wall = run_cell(cell, emit=lambda i, result: conn.send(("result", i, result)))
+        conn.send(("done", wall))
     except InputError as exc:
         conn.send(("error", f"bad input: {exc}"))
     except BaseException as exc:  # noqa: BLE001 - the parent turns it into an error record
@@ -153,39 +158,57 @@ def hard_limit(cell: Cell) -> float:
 
 
 class CellProcess:
-    """One cell in a forked child with a hard wall-clock limit."""
+    """One cell in a forked child with a hard wall-clock limit; the child streams each query's result."""
 
     def __init__(self, cell: Cell):
         ctx = mp.get_context("fork")
         self.cell = cell
+        self.results: dict[int, Result] = {}
         self.recv, send = ctx.Pipe(duplex=False)
         self.proc = ctx.Process(target=_child, args=(cell, send), daemon=True)
         self.start = time.perf_counter()
         self.proc.start()
         send.close()
 
+    def _rest(self, status: str, message: str) -> list[Result]:
+        """The results received, and for every query without one a failure: the query that was running
+        gets `message`, the ones after it were never started."""
+        keys, out = self.cell.keys, []
+        first = len(self.results)
+        for i, k in enumerate(keys):
+            if i in self.results:
+                out.append(self.results[i])
+            elif i == first:
+                out.append(failure_result(k, status, message))
+            else:
+                out.append(failure_result(k, "error", f"not run: the cell's process ended at query {first} "
+                                                      f"({status})"))
+        return out
+
     def poll(self) -> tuple[list[Result], float | None] | None:
         """(one result per key of the cell, wall seconds) once the child is done or killed at its hard
-        limit; None while it runs. A failed replanning cell fails every query of it."""
-        keys = self.cell.keys
-        if self.recv.poll():
+        limit; None while it runs. A query-set cell that fails keeps the answers it gave before."""
+        while self.recv.poll():
             try:
-                kind, payload = self.recv.recv()
+                kind, *payload = self.recv.recv()
             except (EOFError, OSError):
-                kind, payload = "crash", None
-            self.proc.join(5)
-            if kind == "ok":
-                return [Result.from_json(r) for r in payload[0]], payload[1]
-            if kind == "error":
-                return [failure_result(k, "error", payload) for k in keys], None
+                break  # the child closed the pipe: its exit is handled below
+            if kind == "result":
+                self.results[payload[0]] = Result.from_json(payload[1])
+            elif kind == "done":
+                self.proc.join(5)
+                return self._rest("error", "no result"), payload[0]
+            else:
+                self.proc.join(5)
+                return self._rest("error", payload[0]), None
         if not self.proc.is_alive():
             self.proc.join()
-            return [failure_result(k, "error", f"solver process died (exit code {self.proc.exitcode}) "
-                                               "without a result") for k in keys], None
+            return self._rest("error", f"solver process died (exit code {self.proc.exitcode}) without a result"), None
         limit = hard_limit(self.cell)
         if time.perf_counter() - self.start > limit:
             self.proc.kill()
             self.proc.join()
-            return [failure_result(k, "timeout", f"killed at the hard limit of {limit:.0f} s (the solver "
-                                                 f"ignored its own {k.time_limit:g} s limit)") for k in keys], None
+            k = self.cell.keys[min(len(self.results), len(self.cell.keys) - 1)]
+            return self._rest("timeout", f"killed at the cell's hard limit of {limit:.0f} s (the solver ignored "
+                                         f"its own {k.time_limit:g} s limit)"), None
         return None

@@ -236,13 +236,41 @@ class _Crashes(Formulation):
         os._exit(7)
 
 
+class _CrashesOnSecond(Formulation):
+    """Answers (not solved) until its second query of a process, then kills the process."""
+    name = "test-crashes-second"
+    calls = 0
+
+    def solve(self, problem):
+        type(self).calls += 1
+        if type(self).calls == 2:
+            os._exit(9)
+        return self.base_result(problem, "not_found", {}, message="answered")
+
+
+FAULTY = (_Raises, _Hangs, _Crashes, _CrashesOnSecond)
+
+
 @pytest.fixture
 def faulty_methods():
-    for cls in (_Raises, _Hangs, _Crashes):
+    for cls in FAULTY:
         REGISTRY[cls.name] = cls
     yield
-    for cls in (_Raises, _Hangs, _Crashes):
+    for cls in FAULTY:
         REGISTRY.pop(cls.name, None)
+
+
+def test_a_query_set_cell_that_dies_keeps_the_answers_it_gave(tmp_path, faulty_methods):
+    """The child streams each query's result: when it dies at the second query, the first keeps its
+    answer, the second is the crash, and the third says it was never run."""
+    grid = {"time_limit": {"*": 5}, "cells": [
+        {"method": "test-crashes-second", "systems": [3], "queries": {"first": 3}, "planner": "warm"}]}
+    work = tmp_path / "records"
+    run_grid(expand(grid), work, workers=1, progress=False)
+    recs = sorted(read_records(work), key=lambda r: r.key.position)
+    assert [r.result.status for r in recs] == ["not_found", "error", "error"]
+    assert recs[0].result.message == "answered" and "exit code 9" in recs[1].result.message
+    assert "not run" in recs[2].result.message
 
 
 def test_faulty_cells_become_records_at_their_limit(tmp_path, faulty_methods, monkeypatch):
