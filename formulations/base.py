@@ -32,6 +32,11 @@ from paamp_bench.records import Result
 from paamp_bench.verify import verify_plan
 
 REGISTRY: dict[str, type["Formulation"]] = {}
+# The question a method answers, declared on its class and written into every record. "first plan":
+# any admissible plan (of at most the stated length); "minimal horizon": a plan of the fewest segments,
+# proved minimal. The report never ranks methods of different tracks together.
+FIRST_PLAN, MINIMAL_HORIZON = "first plan", "minimal horizon"
+TRACKS = (FIRST_PLAN, MINIMAL_HORIZON)
 DEFAULT_TIME_LIMIT = 60.0
 
 
@@ -39,6 +44,8 @@ def register(cls: type["Formulation"]) -> type["Formulation"]:
     """Class decorator: make a formulation available by its `name`."""
     if not getattr(cls, "name", None):
         raise TypeError(f"{cls.__name__} needs a name")
+    if cls.track not in TRACKS:
+        raise TypeError(f"{cls.__name__}.track must be one of {TRACKS}, got {cls.track!r}")
     if cls.name in REGISTRY and REGISTRY[cls.name] is not cls:
         raise ValueError(f"method name {cls.name!r} registered twice")
     REGISTRY[cls.name] = cls
@@ -170,6 +177,9 @@ class Formulation(ABC):
     name: ClassVar[str] = ""
     description: ClassVar[str] = ""
     solver: ClassVar[str] = ""
+    track: ClassVar[str] = MINIMAL_HORIZON
+    library_free: ClassVar[bool] = False  # plans on W_d itself: no polytope sequence, verified on W_d
+    code_files: ClassVar[tuple[str, ...]] = ()  # modules outside formulations/ the method runs (staleness)
     options: ClassVar[tuple[Option, ...]] = ()
 
     def __init__(self) -> None:
@@ -194,7 +204,7 @@ class Formulation(ABC):
 
     @classmethod
     def schema_json(cls) -> dict:
-        return {"name": cls.name, "description": cls.description, "solver": cls.solver,
+        return {"name": cls.name, "description": cls.description, "solver": cls.solver, "track": cls.track,
                 "options": [o.to_json() for o in cls.options]}
 
     @abstractmethod
@@ -226,7 +236,8 @@ class Formulation(ABC):
         lib = problem.library
         return Result(system=lib.system.to_json(), method=self.name, settings=settings, status=status,
                       x0=problem.x0.tolist(), xf=problem.xf.tolist(), library=str(lib.path or ""),
-                      library_sha256=lib.sha256, solver=self.solver, solver_version=self.solver_version(), **kw)
+                      library_sha256=lib.sha256, solver=self.solver, solver_version=self.solver_version(),
+                      track=self.track, **kw)
 
     def run(self, problem: Problem) -> Result:
         """solve() then verify; exceptions in a backend become status error, not a traceback."""
@@ -239,8 +250,9 @@ class Formulation(ABC):
             return self.base_result(problem, "error", dict(options, time_limit=problem.time_limit),
                                     message=f"{type(exc).__name__}: {exc} | "
                                             + traceback.format_exc(limit=2).strip().splitlines()[-1])
-        if result.sequence:
-            check = verify_plan(problem.library, problem.x0, problem.xf, result.sequence, result.omegas)
+        if result.sequence or (self.library_free and result.omegas):
+            sequence = None if self.library_free else result.sequence
+            check = verify_plan(problem.library, problem.x0, problem.xf, sequence, result.omegas)
             result.verification = check.to_dict()
             result.plan_effort = effort(result.omegas)
             if result.status == "solved" and not check.ok:

@@ -42,7 +42,7 @@ Leaves (k = l) are decided by the exact sequence LP, which also returns the omeg
 Options: graph, distance, prefix (True), backward (1), relax (False: measured on systems 3, 4,
 7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about 100-400 ms
 against about 0.5 ms for a prefix LP, so it is 40-140x slower overall),
-max_horizon (12). Prefix LP results are kept across the horizons of one solve
+max_horizon (12), min_horizon (1; min = max searches one fixed horizon). Prefix LP results are kept across the horizons of one solve
 (a prefix's forward reachability does not depend on l).
 """
 
@@ -60,6 +60,7 @@ from paamp_bench.errors import InputError
 from paamp_bench.lp import PolytopeLP, new_highs, pass_arrays
 
 from .base import Formulation, Option, Problem, Stopwatch, register
+from .milp import MIN_HORIZON, check_horizons, horizons_words
 
 
 
@@ -222,10 +223,12 @@ class BranchAndBound(Formulation):
                                         "graph)", minimum=0),
         Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
         Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1),
+        MIN_HORIZON,
     )
 
     @classmethod
     def check_options(cls, opts: dict) -> None:
+        check_horizons(cls.name, opts)
         if opts["distance"] and not opts["graph"]:
             raise InputError("bnb option distance=true needs graph=true (distances are measured in the mode "
                              "graph): set distance=false too")
@@ -256,7 +259,8 @@ class BranchAndBound(Formulation):
             tuple(float(v) for v in problem.x0), {})
         per_horizon = []
         status, message, solution = "infeasible", "", None
-        for l in range(1, opts["max_horizon"] + 1):
+        first = opts["min_horizon"]
+        for l in range(first, opts["max_horizon"] + 1):
             hc = Stopwatch()
             nodes_before = stats["nodes"]
             relax = None
@@ -271,7 +275,7 @@ class BranchAndBound(Formulation):
                                     "nodes": stats["nodes"] - nodes_before})
                 status = "timeout"
                 message = f"time limit {problem.time_limit:g} s reached in horizon l = {l}" + \
-                          (f"; infeasible proved for l <= {l - 1}" if l > 1 else "")
+                          (f"; infeasible proved for {horizons_words(first, l - 1)}" if l > first else "")
                 break
             per_horizon.append({"l": l, "status": "feasible" if solution else "infeasible", "t_solve_ms": hc.ms,
                                 "nodes": stats["nodes"] - nodes_before})
@@ -279,7 +283,8 @@ class BranchAndBound(Formulation):
                 status = "solved"
                 break
         else:
-            message = f"every tree for l <= {opts['max_horizon']} exhausted: proved infeasible on this library"
+            message = (f"every tree for {horizons_words(first, opts['max_horizon'])} exhausted: proved infeasible "
+                       "on this library")
         t_solve = clock.ms
         lps = stats["relaxation_lps"] + stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_lps"] \
             + stats["backward_node_lps"]

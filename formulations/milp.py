@@ -18,7 +18,8 @@ Methods:
 - bigm-ortools-highs: OR-Tools model_builder with its own bundled HiGHS.
 CP-SAT is not offered: it cannot take continuous variables.
 
-Options: max_horizon (12); objective, feasibility (the paper's CSP) or effort
+Options: max_horizon (12); min_horizon (1: the sweep's start; min = max solves one fixed horizon);
+objective, feasibility (the paper's CSP) or effort
 (min sum |c_{k+1} - c_k|, solved at the minimal horizon only, with a zero gap);
 support_rows (big-M only, default true: the aggregated support rows of
 `paamp_bench.builder`; false gives the textbook big-M).
@@ -33,15 +34,32 @@ import highspy
 import numpy as np
 
 from paamp_bench.builder import OBJECTIVES, ModelArrays, effort
+from paamp_bench.errors import InputError
 from paamp_bench.lp import new_highs, pass_arrays, quiet_stdout
 
 from .base import Formulation, Option, Problem, Stopwatch, register
 
 MAX_HORIZON = Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1)
+MIN_HORIZON = Option("min_horizon", "int", 1, "first horizon l swept; > 1 skips the shorter ones, so the answer is "
+                     "not proved minimal (min = max: one fixed horizon, the horizon scaling family)", minimum=1)
 OBJECTIVE = Option("objective", "str", "feasibility",
                    "feasibility: the paper's CSP; effort: min sum |c_{k+1} - c_k| at the minimal horizon",
                    choices=OBJECTIVES)
 SUPPORT_ROWS = Option("support_rows", "bool", True, "big-M: add the aggregated support rows (false: textbook)")
+
+
+def check_horizons(method: str, opts: dict) -> None:
+    """min_horizon <= max_horizon (InputError otherwise)."""
+    if opts.get("min_horizon", 1) > opts["max_horizon"]:
+        raise InputError(f"{method} option min_horizon = {opts['min_horizon']} exceeds max_horizon = "
+                         f"{opts['max_horizon']}")
+
+
+def horizons_words(first: int, last: int) -> str:
+    """'l <= last' for a sweep from 1, else 'first <= l <= last' (or 'l = first')."""
+    if first == 1:
+        return f"l <= {last}"
+    return f"l = {first}" if first == last else f"{first} <= l <= {last}"
 
 
 @dataclass
@@ -64,7 +82,11 @@ class MilpFormulation(Formulation):
 
     form: str = "bigm"
     graph_aware: bool = False
-    options = (MAX_HORIZON, OBJECTIVE)  # big-M forms of the builder add SUPPORT_ROWS (see _make)
+    options = (MAX_HORIZON, MIN_HORIZON, OBJECTIVE)  # big-M forms of the builder add SUPPORT_ROWS (see _make)
+
+    @classmethod
+    def check_options(cls, opts: dict) -> None:
+        check_horizons(cls.name, opts)
 
     @abstractmethod
     def solve_arrays(self, model: ModelArrays, time_limit: float, problem: Problem) -> HorizonOutcome:
@@ -106,7 +128,8 @@ class MilpFormulation(Formulation):
         # the limit is a budget for t_solve (the solvers' time), the quantity that is compared; model
         # builds are apart, so a slow builder (Pyomo) does not eat its solver's budget
         status, message, solution, size = "not_found", "", None, {}
-        for l in range(1, opts["max_horizon"] + 1):
+        first = opts.get("min_horizon", 1)
+        for l in range(first, opts["max_horizon"] + 1):
             remaining = problem.time_limit - total_solve / 1e3
             if remaining <= 0:
                 status = "timeout"
@@ -129,12 +152,12 @@ class MilpFormulation(Formulation):
             if out.status == "infeasible":
                 continue
             status = "timeout" if out.status == "timeout" else "error"
-            proved = f"; infeasible proved for l <= {l - 1}" if l > 1 else ""
+            proved = f"; infeasible proved for {horizons_words(first, l - 1)}" if l > first else ""
             message = f"horizon l = {l}: {out.status}" + (f" ({out.message})" if out.message else "") + proved
             break
         else:
             status = "infeasible"
-            message = f"proved infeasible for every horizon l <= {opts['max_horizon']} on this library"
+            message = f"proved infeasible for every horizon {horizons_words(first, opts['max_horizon'])} on this library"
         nodes = [h["nodes"] for h in per_horizon if h.get("nodes") is not None]
         res = self.base_result(problem, status, settings, t_solve_ms=total_solve, t_build_ms=t_build,
                                nodes=int(sum(nodes)) if nodes else None, message=message,
@@ -242,7 +265,7 @@ class OrtoolsMilp(MilpFormulation):
 def _make(name: str, base: type, form: str, graph_aware: bool = False, backend: str | None = None,
           description: str = "") -> type:
     attrs = {"name": name, "form": form, "graph_aware": graph_aware, "description": description,
-             "options": (MAX_HORIZON, OBJECTIVE, SUPPORT_ROWS) if form == "bigm" else (MAX_HORIZON, OBJECTIVE)}
+             "options": (MAX_HORIZON, MIN_HORIZON, OBJECTIVE) + ((SUPPORT_ROWS,) if form == "bigm" else ())}
     if backend is not None:
         attrs["backend"] = backend
         attrs["solver"] = f"ortools-{backend}"

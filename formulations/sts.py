@@ -36,12 +36,13 @@ from paamp_bench.builder import SequenceLP
 from paamp_bench.errors import InputError
 from paamp_bench.graph import WalkSearch
 
-from .base import Formulation, Option, Problem, Stopwatch, register
+from .base import FIRST_PLAN, Formulation, Option, Problem, Stopwatch, register
 from .conflicts import ConflictLearning, Memo, Nogoods, PrunedWalkSearch
 
 @register
 class SequenceThenSolve(ConflictLearning, Formulation):
     name = "sts"
+    track = FIRST_PLAN
     description = "paper Algorithm 1: volume-heuristic k-shortest walks + fixed-sequence LP (highspy)"
     solver = "highs"
     options = (

@@ -57,6 +57,8 @@ from .lp import INF, PolytopeLP, new_highs, pass_arrays
 
 
 OBJECTIVES = ("feasibility", "effort")
+# objectives of the layered model (`free_end`): any plan of at most L segments, or the fewest segments
+LAYERED_OBJECTIVES = ("feasibility", "segments")
 
 
 def effort(omegas: np.ndarray) -> float:
@@ -79,6 +81,7 @@ class ModelArrays:
     omega_cols: np.ndarray  # (l, n)
     z_cols: np.ndarray | None = None  # (l, m) for MILPs
     effort_cols: np.ndarray | None = None  # (l, n - 2) with the effort objective
+    stop_cols: np.ndarray | None = None  # (l,) "the plan has ended before this segment" (free_end)
     form: str = "sequence"
     info: dict = field(default_factory=dict)
 
@@ -148,9 +151,23 @@ class FormulationBuilder:
     @cached_property
     def big_m(self) -> np.ndarray:
         """Per-row M_r = max over the union's bounding box of A_r omega - b_r (>= 0)."""
-        lo, hi = self.union_box
+        return self.big_m_over(*self.union_box)
+
+    def big_m_over(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """Per-row M_r = max over the box [lo, hi] of A_r omega - b_r (>= 0)."""
         A = self.library.A
         return np.maximum(np.maximum(A * hi, A * lo).sum(axis=1) - self.library.b, 0.0)
+
+    def rest_point(self, xf) -> np.ndarray:
+        """omega_f with H(0) omega_f = H(T) omega_f = xf (least norm): a segment that starts and ends at
+        xf, the value of an ended layer of the layered model. InputError if none exists."""
+        K = np.vstack([self.H0, self.HT])
+        rhs = np.concatenate([xf, xf]).astype(float)
+        w = np.linalg.lstsq(K, rhs, rcond=None)[0]
+        if np.abs(K @ w - rhs).max() > 1e-9:
+            raise InputError(f"no segment of order n = {self.n} starts and ends at xf = {np.asarray(xf).tolist()}: "
+                             "the layered model needs one for its ended layers")
+        return w
 
     # ---- shared rows -------------------------------------------------------------------------
     def _linking(self, l: int, omega_cols: np.ndarray, x0: np.ndarray, xf: np.ndarray):
@@ -223,16 +240,30 @@ class FormulationBuilder:
 
     # ---- MILPs ------------------------------------------------------------------------------
     def milp(self, l: int, x0, xf, form: str = "bigm", predecessors: list[np.ndarray] | None = None,
-             objective: str = "feasibility", support_rows: bool = True) -> ModelArrays:
+             objective: str = "feasibility", support_rows: bool = True, free_end: bool = False) -> ModelArrays:
         """Big-M or convex-hull MILP over a horizon of l segments (optionally graph-aware).
 
         `objective` is feasibility or effort; `support_rows` adds the aggregated
         support rows to big-M (the hull implies them, so it ignores the flag).
+
+        `free_end` (big-M only) makes l a most: the layered model over l layers in
+        which the plan may end at any layer. Each layer gets one more disjunct, "ended"
+        (binary e_s, sum_i z_si + e_s = 1), whose set is the point omega_f, a segment
+        that starts and ends at xf (`rest_point`), written with its own big-M rows;
+        e_1 = 0 and e_s <= e_{s+1}, so the ended layers are a suffix. The continuity rows
+        and the goal row of layer l are kept: ended layers start and end at xf, so the
+        last used layer ends at xf; they are not part of the plan, so no polytope rows
+        hold them (the box and the M values are widened to contain omega_f). Its
+        objectives are feasibility (any plan of at most l segments) and segments
+        (min sum_s (1 - e_s): the fewest segments, the minimal horizon in one MILP).
         """
         if form not in ("bigm", "hull"):
             raise InputError(f"unknown MILP form {form!r}: choose bigm or hull")
-        if objective not in OBJECTIVES:
-            raise InputError(f"unknown objective {objective!r}: choose one of {', '.join(OBJECTIVES)}")
+        allowed = LAYERED_OBJECTIVES if free_end else OBJECTIVES
+        if objective not in allowed:
+            raise InputError(f"unknown objective {objective!r}: choose one of {', '.join(allowed)}")
+        if free_end and form != "bigm":
+            raise InputError("free_end (the layered model) is written for the big-M form only")
         if not isinstance(l, (int, np.integer)) or l < 1:
             raise InputError(f"horizon l must be a positive integer, got {l!r}")
         self._check_bounded()
@@ -247,6 +278,14 @@ class FormulationBuilder:
         if objective == "effort":
             effort_cols = ncols + np.arange(l * (n - 2)).reshape(l, n - 2)
             ncols += l * (n - 2)
+        stop_cols = ncols + np.arange(l) if free_end else None
+        ncols += l if free_end else 0
+        ulo, uhi = self.union_box
+        big_m = self.big_m
+        if free_end:  # ended layers sit at omega_f: the box and the M values must hold it too
+            omega_f = self.rest_point(xf)
+            ulo, uhi = np.minimum(ulo, omega_f), np.maximum(uhi, omega_f)
+            big_m = self.big_m_over(ulo, uhi)
         lr, lc, lv, lrhs, r = self._linking(l, omega_cols, x0, xf)
         rows, cols, vals = [lr], [lc], [lv]
         lo_rows, hi_rows = [lrhs], [lrhs]
@@ -258,9 +297,9 @@ class FormulationBuilder:
                 # A_r omega_s + M_r z_{s,owner(r)} <= b_r + M_r
                 rows += [coo.row + r, np.arange(R) + r]
                 cols += [omega_cols[s][coo.col], z_cols[s][owner]]
-                vals += [coo.data, self.big_m]
+                vals += [coo.data, big_m]
                 lo_rows.append(np.full(R, -INF))
-                hi_rows.append(lib.b + self.big_m)
+                hi_rows.append(lib.b + big_m)
                 r += R
                 if support_rows:
                     # D omega_s - sum_i hi_i(D) z_si <= 0 and D omega_s - sum_i lo_i(D) z_si >= 0
@@ -273,6 +312,10 @@ class FormulationBuilder:
                     rows += [dr + r, zr + r, dr + r + k, zr + r + k]
                     cols += [omega_cols[s][dc], zc, omega_cols[s][dc], zc]
                     vals += [D[dr, dc], -shi.T.ravel(), D[dr, dc], -slo.T.ravel()]
+                    if free_end:  # the ended disjunct is the point omega_f: its support values are D omega_f
+                        rows += [np.arange(k) + r, np.arange(k) + r + k]
+                        cols += [np.full(k, stop_cols[s]), np.full(k, stop_cols[s])]
+                        vals += [-(D @ omega_f), -(D @ omega_f)]
                     lo_rows += [np.full(k, -INF), np.zeros(k)]
                     hi_rows += [np.zeros(k), np.full(k, INF)]
                     r += 2 * k
@@ -301,13 +344,15 @@ class FormulationBuilder:
                 lo_rows.append(np.full(2 * k, -INF))
                 hi_rows.append(np.zeros(2 * k))
                 r += 2 * k
-            # exactly one polytope per segment
-            rows.append(np.full(m, r))
-            cols.append(z_cols[s])
-            vals.append(np.ones(m))
+            # exactly one polytope per segment (or the ended disjunct)
+            rows.append(np.full(m + bool(free_end), r))
+            cols.append(np.append(z_cols[s], stop_cols[s]) if free_end else z_cols[s])
+            vals.append(np.ones(m + bool(free_end)))
             lo_rows.append(np.ones(1))
             hi_rows.append(np.ones(1))
             r += 1
+        if free_end:
+            r = self._ended_rows(omega_cols, stop_cols, omega_f, uhi - ulo, r, rows, cols, vals, lo_rows, hi_rows)
         if predecessors is not None:
             for s in range(l - 1):
                 for j in range(m):
@@ -330,7 +375,6 @@ class FormulationBuilder:
                 hi_rows.append(np.full(k, INF))
                 r += k
         A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r, ncols))
-        ulo, uhi = self.union_box
         col_lo = np.concatenate([np.tile(ulo, l), np.zeros(l * m)])
         col_hi = np.concatenate([np.tile(uhi, l), np.ones(l * m)])
         integrality = np.concatenate([np.zeros(l * n, dtype=np.int8), np.ones(l * m, dtype=np.int8)])
@@ -339,7 +383,13 @@ class FormulationBuilder:
             col_lo = np.concatenate([col_lo, np.tile(np.minimum(blo, 0.0).ravel(), l)])
             col_hi = np.concatenate([col_hi, np.tile(np.maximum(bhi, 0.0).ravel(), l)])
             integrality = np.concatenate([integrality, np.zeros(l * m * n, dtype=np.int8)])
+        if free_end:
+            col_lo = np.concatenate([col_lo, np.zeros(l)])
+            col_hi = np.concatenate([col_hi, np.zeros(1), np.ones(l - 1)])  # e_1 = 0: at least one segment
+            integrality = np.concatenate([integrality, np.ones(l, dtype=np.int8)])
         c = np.zeros(ncols)
+        if objective == "segments":
+            c[stop_cols] = -1.0  # min sum_s (1 - e_s) = l - sum_s e_s
         if objective == "effort":
             # |c_{k+1} - c_k| <= 2 c_max bounds each e; the bound keeps the relaxation finite
             c[effort_cols.ravel()] = 1.0
@@ -348,8 +398,31 @@ class FormulationBuilder:
             integrality = np.concatenate([integrality, np.zeros(effort_cols.size, dtype=np.int8)])
         return ModelArrays(c, A, np.concatenate(lo_rows), np.concatenate(hi_rows), col_lo, col_hi,
                            integrality, omega_cols, z_cols, effort_cols if objective == "effort" else None,
-                           form=form, info={"l": l, "graph_aware": predecessors is not None, "objective": objective,
-                                 "support_rows": bool(support_rows and form == "bigm")})
+                           stop_cols, form=form,
+                           info={"l": l, "graph_aware": predecessors is not None, "objective": objective,
+                                 "support_rows": bool(support_rows and form == "bigm"), "free_end": free_end})
+
+    @staticmethod
+    def _ended_rows(omega_cols, stop_cols, omega_f, width, r: int, rows, cols, vals, lo_rows, hi_rows) -> int:
+        """The layered model's own rows (see `milp`): |omega_s - omega_f| <= width (1 - e_s), componentwise
+        (width: the box's, so the rows are void when e_s = 0), and e_s - e_{s+1} <= 0. Returns the next row."""
+        n = len(omega_f)
+        for s in range(len(stop_cols)):
+            for sign in (1.0, -1.0):  # sign (omega_s - omega_f) + width e_s <= width
+                rows += [np.arange(n) + r, np.arange(n) + r]
+                cols += [omega_cols[s], np.full(n, stop_cols[s])]
+                vals += [np.full(n, sign), width]
+                lo_rows.append(np.full(n, -INF))
+                hi_rows.append(width + sign * omega_f)
+                r += n
+        for s in range(len(stop_cols) - 1):
+            rows.append(np.full(2, r))
+            cols.append(stop_cols[s:s + 2])
+            vals.append(np.array([1.0, -1.0]))
+            lo_rows.append(np.full(1, -INF))
+            hi_rows.append(np.zeros(1))
+            r += 1
+        return r
 
 
 class SequenceLP:

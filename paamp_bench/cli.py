@@ -276,6 +276,15 @@ def cmd_direct(args) -> int:
     return 0
 
 
+def cmd_subset(args) -> int:
+    from .subsets import write_subsets
+
+    for sid in args.systems or sorted(SYSTEMS):
+        for path in write_subsets(sid, args.sizes, args.parent):
+            print(f"system {sid}: {path}")
+    return 0
+
+
 def cmd_queries(args) -> int:
     from .queries import build_query_set, load_query_set, write_query_set
 
@@ -526,6 +535,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torque limit as a fraction of u_max (ignored with --save, which stores 1 and 0.9)")
     s.add_argument("--save", action="store_true",
                    help="store the result for 1.0 and 0.9 u_max in results/reference/ (the report reads it)")
+
+    s = command("subset", "write the nested sub-libraries of the library-size family: the first M polytopes "
+                          "of a library (role first-M), certificate kept", cmd_subset)
+    s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")],
+                   help="systems, comma-separated (default: all eight)")
+    s.add_argument("--sizes", type=lambda t: [_positive_int("--sizes")(x) for x in t.split(",")],
+                   default=[50, 100, 150], help="sizes M, comma-separated (default 50,100,150)")
+    s.add_argument("--parent", default="default", help="the library role to cut (default: default)")
 
     s = command("queries", "write (or check) each system's committed query set: the swing-up, planted queries "
                            "with a known plan on W_d, random pairs", cmd_queries)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from scipy.optimize import minimize
@@ -62,9 +63,10 @@ def _constraints(system: System, l: int, x0, xf, scale: float):
     return E, f, torque, ineq, ineq_jac
 
 
-def find_plan(system: System, l: int, starts: int = 30, scale: float = 1.0, seed: int = 0,
-              x0=X0_DEFAULT, xf=XF_DEFAULT) -> np.ndarray | None:
-    """A verified l-segment plan (l, n) on W_d (torque <= scale u_max at the samples), or None."""
+def attempts(system: System, l: int, starts: int = 30, scale: float = 1.0, seed: int = 0,
+             x0=X0_DEFAULT, xf=XF_DEFAULT) -> Iterator[np.ndarray | None]:
+    """One SLSQP run per start (seeded by seed, system and l): each yields its verified l-segment plan
+    (l, n) on W_d (torque <= scale u_max at the samples, boundary, continuity, box), or None."""
     n = system.n
     x0, xf = np.asarray(x0, float), np.asarray(xf, float)
     E, f, torque, ineq, ineq_jac = _constraints(system, l, x0, xf, scale)
@@ -81,10 +83,15 @@ def find_plan(system: System, l: int, starts: int = 30, scale: float = 1.0, seed
                        method="SLSQP", bounds=list(zip(lo, hi)), constraints=cons,
                        options={"maxiter": 300, "ftol": 1e-10})
         w = res.x
-        if np.abs(E @ w - f).max() <= 1e-6 and np.abs(torque(w)).max() <= scale * system.u_max + TOL \
-                and np.all(w >= lo - 1e-9) and np.all(w <= hi + 1e-9):
-            return w.reshape(l, n)
-    return None
+        ok = np.abs(E @ w - f).max() <= 1e-6 and np.abs(torque(w)).max() <= scale * system.u_max + TOL \
+            and np.all(w >= lo - 1e-9) and np.all(w <= hi + 1e-9)
+        yield w.reshape(l, n) if ok else None
+
+
+def find_plan(system: System, l: int, starts: int = 30, scale: float = 1.0, seed: int = 0,
+              x0=X0_DEFAULT, xf=XF_DEFAULT) -> np.ndarray | None:
+    """The first verified l-segment plan (l, n) on W_d over the starts of `attempts`, or None."""
+    return next((w for w in attempts(system, l, starts, scale, seed, x0, xf) if w is not None), None)
 
 
 def shortest_direct_horizon(system: System, max_l: int = 12, starts: int = 30, scale: float = 1.0) -> dict:

@@ -44,6 +44,7 @@ def export_instance(library, method_name: str, horizon: int | None, x0, xf, fmt:
                     options: dict | None = None) -> dict:
     """Write the model and `<out>.json`; returns the manifest."""
     from formulations import Problem, get_method
+    from formulations.layered import LayeredHighs
     from formulations.milp import MilpFormulation
 
     from .lp import new_highs, pass_arrays, quiet_stdout
@@ -56,7 +57,13 @@ def export_instance(library, method_name: str, horizon: int | None, x0, xf, fmt:
     method = get_method(method_name)
     opts = method.resolve_options(options or {})
     problem = Problem(library, x0, xf, options=opts)
-    if isinstance(method, MilpFormulation) and not method.name.startswith("gdp-"):
+    if isinstance(method, LayeredHighs):  # one model over L layers (--horizon, else max_horizon)
+        horizon = horizon or opts["max_horizon"]
+        model = method.compiled(library).milp(horizon, problem.x0, problem.xf, "bigm",
+                                              predecessors=problem.graph.predecessors, objective=method.objective,
+                                              support_rows=True, free_end=True)
+        kind, known = "layered-milp", ""
+    elif isinstance(method, MilpFormulation) and not method.name.startswith("gdp-"):
         if horizon is None or horizon < 1:
             raise InputError("--horizon L (a positive number of segments) is needed for a MILP method")
         pred = problem.graph.predecessors if method.graph_aware else None
@@ -90,6 +97,8 @@ def export_instance(library, method_name: str, horizon: int | None, x0, xf, fmt:
                 "columns": {"omega": [0, int(horizon) * library.n],
                             "z": [int(model.z_cols.min()), int(model.z_cols.max()) + 1]
                             if model.z_cols is not None and model.z_cols.size else None,
+                            "ended": [int(model.stop_cols[0]), int(model.stop_cols[-1]) + 1]
+                            if model.stop_cols is not None else None,
                             "total": int(model.A.shape[1])},
                 "rows": int(model.A.shape[0]), "binaries": int(np.count_nonzero(model.integrality)),
                 "sense": "minimise", "known_answer": known}

@@ -125,10 +125,14 @@ def _cold_planner(lib, key: CellKey, warmup: int):
 
 
 def failure_result(key: CellKey, status: str, message: str) -> Result:
-    """The result of a cell that produced none (killed, crashed, bad input): at its time limit in every table."""
+    """The result of a cell that produced none (killed, crashed, bad input): at its time limit in every table,
+    in its method's track."""
+    from formulations import REGISTRY
+
+    track = REGISTRY[key.method].track if key.method in REGISTRY else ""
     return Result(system=SYSTEMS[key.system].to_json(), method=key.method,
                   settings=dict(key.options, time_limit=key.time_limit), status=status, x0=list(key.x0),
-                  xf=list(key.xf), message=message)
+                  xf=list(key.xf), message=message, track=track)
 
 
 def _die_with_parent() -> None:

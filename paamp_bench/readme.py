@@ -28,8 +28,7 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
     if README_START not in text or README_END not in text:
         return False
     detail = tables["formulations_detail"]
-    milp = detail[~detail["method"].isin(["bnb"]) & ~detail["method"].str.startswith("sts")] if len(detail) \
-        else detail
+    milp = detail[(detail["track"] == "minimal horizon") & (detail["method"] != "bnb")] if len(detail) else detail
     rel = report_path.relative_to(ROOT) if report_path.is_relative_to(ROOT) else report_path
     plots = f"{Path(rel).parent}/plots"
     body = [README_START, "", f"_{provenance}. Full tables: [{rel}]({rel})._", "",
@@ -41,7 +40,8 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             "<details><summary><b>The MILPs per system</b>: minimal l, lT, t_solve in total and per horizon "
             "(l = 1, 2, ...), nodes (HiGHS reports them; OR-Tools' model_builder does not), model size at the "
             "last horizon, build time</summary>", "", _md(milp), "", "</details>", "",
-            "**Minimal horizons**: MILPs and bnb prove l; sts reports the l it found", "", _md(tables["horizons"]),
+            "**Minimal horizons**: the minimal-horizon methods prove l; the first-plan methods report the l they "
+            "found", "", _md(tables["horizons"]),
             "", "**Big-M: what the support rows earn** (textbook big-M is `off`)", "", _md(tables["support_rows"]),
             "", "**Minimum effort at the minimal horizon** (objective=effort)", "", _md(tables["effort"]), "",
             "**The Pyomo GDP references** (build apart; twin: the direct builder's model of the same form)", "",
@@ -50,15 +50,18 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             "conflict LPs included)", "", _md(tables["sts_learning"]), "",
             "**The query sets, every configuration over every query** (cold; ranked within its track)", "",
             _md(tables["query_sets"]), "",
-            "**First plan against minimal horizon on the query sets** (sts's l against bnb's proved l*)", "",
-            _md(tables["first_plan_length"]), "",
+            "**First plan against minimal horizon on the query sets** (a first-plan method's l against bnb's "
+            "proved l*)", "", _md(tables["first_plan_length"]), "",
             "**Replanning: one planner across each system's query set** (cold: each query alone; warm: the set "
             "in order through one planner that keeps its nogoods)", "", _md(tables["replanning"]), "",
             "**The libraries on the same queries**", "", _md(tables["decompositions"]), "",
+            "**Scaling families** (exponent of t_solve in the library size m, rate per segment of fixed horizon "
+            "l; censored fit, 95 % bootstrap interval)", "", _md(tables["scaling"]), "",
             f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
             + ", ".join(f"[{k}]({plots}/trajectory-system-{k}.png)" for k in SYSTEMS)
             + "; phase portraits " + ", ".join(f"[{k}]({plots}/phase-system-{k}.png)" for k in SYSTEMS) + ".",
             "", f"![performance profile]({plots}/performance-profile.png)", "",
+            f"![scaling families]({plots}/scaling.png)", "",
             f"![system 1 swing-up]({plots}/trajectory-system-1.png) ![system 1 phase]({plots}/phase-system-1.png)",
             "", README_END]
     start = text.index(README_START)

@@ -75,6 +75,7 @@ class Result:
     model_size: dict = field(default_factory=dict)
     objective: float | None = None
     plan_effort: float | None = None
+    track: str = ""  # the question the method answers: "first plan" or "minimal horizon" (formulations.base)
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -89,8 +90,8 @@ class Result:
         out = {"system": self.system, "method": self.method, "settings": self.settings, "status": self.status,
                "x0": list(map(float, self.x0)), "xf": list(map(float, self.xf)), "k": self.k, "l": self.l,
                "lT": self.lT, "t_solve_ms": self.t_solve_ms, "t_init_ms": self.t_init_ms, "library": self.library,
-               "segments": [{"polytope": int(p), "omega": list(map(float, w))}
-                            for p, w in zip(self.sequence, self.omegas)]}
+               "segments": [{"polytope": int(p) if p is not None else None, "omega": list(map(float, w))}
+                            for p, w in zip(self.sequence or [None] * len(self.omegas), self.omegas)]}
         extra = asdict(self)
         for key in (*out, "sequence", "omegas"):
             extra.pop(key, None)
@@ -109,7 +110,8 @@ class Result:
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown result fields {sorted(unknown)}")
-        data["sequence"] = [int(s["polytope"]) for s in segments]
+        # a library-free plan (direct transcription) names no polytopes: its segments carry polytope null
+        data["sequence"] = [int(s["polytope"]) for s in segments if s["polytope"] is not None]
         data["omegas"] = [list(map(float, s["omega"])) for s in segments]
         return cls(**data)
 
@@ -247,7 +249,7 @@ def clean_json(obj):
 # regression check, this module (containers and tables) and atomic writes, the library builders (a library enters by its content hash) the query sets (a query enters a cell's key by value) and the goal sets (facts drawn from records). What a cell runs and how it is timed is in harness.py, which is part of the core.
 NOT_CODE = {"report.py", "readme.py", "cli.py", "progress.py", "__main__.py", "leases.py", "runner.py", "regress.py",
             "records.py", "fsutil.py", "decompose.py", "certify.py", "coverage.py", "direct.py",
-            "export.py", "iris.py", "queries.py", "reachable.py"}
+            "export.py", "iris.py", "queries.py", "reachable.py", "subsets.py", "scaling.py"}
 
 
 def core_files() -> list[str]:
@@ -264,7 +266,7 @@ def method_code_files(method_cls: type) -> tuple[str, ...]:
         path = Path(getattr(module, "__file__", "") or "")
         if path.is_file() and path.resolve().parent == (ROOT / "formulations").resolve() and path.name != "base.py":
             own.append(f"formulations/{path.name}")
-    return tuple(sorted(set(core_files()) | set(own)))
+    return tuple(sorted(set(core_files()) | set(own) | set(getattr(method_cls, "code_files", ()))))
 
 
 def hash_files(files: typing.Iterable[str]) -> str:

@@ -25,15 +25,9 @@ from .records import ROOT, STATUS_MEANING, Results, summarise
 from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
 
 SHIFT_MS = 1.0
-# The question a method answers. "first plan": any admissible plan (sts returns the first admissible
-# walk in its heuristic's order); "minimal horizon": a plan of the fewest segments, proved minimal by
-# the exhausted shorter horizons (the MILP sweeps, bnb). No table ranks methods of different tracks.
+# The question a method answers is each record's `track` ("first plan" or "minimal horizon"), declared
+# on the method's class; no table ranks methods of different tracks together.
 FIRST_PLAN, MINIMAL = "first plan", "minimal horizon"
-TRACKS = {"sts": FIRST_PLAN}
-
-
-def track(method: str) -> str:
-    return TRACKS.get(method, MINIMAL)
 # The paper's Table II (system, l_max) -> (t_solve ms, k, lT s) and Table III (l_max = 1).
 PAPER_TABLE_II = {
     (1, 9): (454.718, 498, 3), (1, 300): (22.038, 23, 3), (2, 9): (147.198, 262, 2.5), (2, 300): (15.346, 27, 2.5),
@@ -57,6 +51,7 @@ def cell_table(frame: pd.DataFrame) -> pd.DataFrame:
     cells["precondition"] = cells["options"].map(lambda o: bool(o.get("precondition", False)))
     # sts with conflict learning is an ablation, not the paper's configuration (its own table)
     cells["learn"] = cells["options"].map(lambda o: bool(o.get("learn", False) or o.get("generalise", False)))
+    cells["track"] = cells["track"].fillna("").astype(str) if "track" in cells else ""
     cells["solved"] = (cells["status"] == "solved").fillna(False).to_numpy(dtype=bool)
     # a query-set cell (cold or warm) answers a query of a committed set: the replanning table's, never
     # merged into the paper's swing-up tables
@@ -213,7 +208,7 @@ def table_formulations(cells: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]
         return f, f
     rows = []
     for _, r in f.sort_values(["system", "label"]).iterrows():
-        rows.append({"W #": int(r.system), "track": track(r.method), "method": r.label, "status": r.status,
+        rows.append({"W #": int(r.system), "track": r.track, "method": r.label, "status": r.status,
                      "l": _fmt(r.l, 0),
                      "lT (s)": _fmt(r.lT, 1), "t_solve (ms) [IQR]": _time(r),
                      "per horizon (ms)": r.per_horizon_ms if r.method != "sts" else "",
@@ -227,7 +222,7 @@ def table_formulations(cells: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]
 def _ranked(groups, unit: str) -> pd.DataFrame:
     """(label, cells) groups ranked by the shifted geometric mean of t_eff within each track: solved,
     count, the mean and the ratio to the fastest of the same track (tracks are never ranked together)."""
-    rows = [{"track": track(grp.method.iloc[0]), "method": label, "solved": int(grp.solved.sum()), unit: len(grp),
+    rows = [{"track": grp.track.iloc[0], "method": label, "solved": int(grp.solved.sum()), unit: len(grp),
              "shifted geomean t_solve (ms)": shifted_geomean(grp.t_eff_ms)} for label, grp in groups]
     if not rows:
         return pd.DataFrame()
@@ -251,12 +246,13 @@ def table_query_sets(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def table_horizons(cells: pd.DataFrame) -> pd.DataFrame:
-    """Minimal horizon: the exact methods' proved l against the l that sequence-then-solve found."""
+    """Minimal horizon: the minimal-horizon methods' proved l (columns `proved`) against the l each
+    first-plan method found (columns `found`)."""
     rows = []
     for sid, grp in formulation_cells(cells).groupby("system"):
         row = {"W #": int(sid)}
-        for _, r in grp.sort_values("label").iterrows():
-            row[r.label] = _fmt(r.l, 0) if r.solved else r.status
+        for _, r in grp.sort_values(["track", "label"], ascending=[False, True]).iterrows():
+            row[f"{r.label} ({'found' if r.track == FIRST_PLAN else 'proved'})"] = _fmt(r.l, 0) if r.solved else r.status
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -376,21 +372,96 @@ def table_replanning(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def table_first_plan_length(cells: pd.DataFrame) -> pd.DataFrame:
-    """Per system: on the queries of its set that both sts (l_max 9, cold) and bnb (cold) answer, how long
-    sts's first admissible plan is against bnb's proved minimal horizon l*: queries where l = l*, the
-    mean and largest excess l - l* (the price of the first-plan track's question)."""
+    """Per system and first-plan method: on the queries of its set that the method (cold, default options)
+    and bnb (cold) both answer, how long the first plan is against bnb's proved minimal horizon l*: queries
+    where l = l*, the mean and largest excess l - l* (the price of the first-plan track's question)."""
     qs = cells[cells.in_set & (cells.planner == "cold") & (cells.variant_label == "default")]
     rows = []
     for (sid, role, _), g in qs.groupby(["system", "library_role", "query_set"]):
-        sts = g[(g.method == "sts") & g.solved].set_index("position")
         bnb = g[(g.method == "bnb") & g.solved].set_index("position")
-        both = sts.index.intersection(bnb.index)
-        if not len(both):
-            continue
-        excess = sts.loc[both, "l"].astype(int) - bnb.loc[both, "l"].astype(int)
-        rows.append({"W #": int(sid), "library": role, "queries both solved": len(both),
-                     "sts l = proved l*": int((excess == 0).sum()), "mean l - l*": _fmt(excess.mean(), 2),
-                     "max l - l*": int(excess.max()), "below l* (must be 0)": int((excess < 0).sum())})
+        for method in sorted(set(g[g.track == FIRST_PLAN].method)):
+            first = g[(g.method == method) & g.solved].set_index("position")
+            both = first.index.intersection(bnb.index)
+            if not len(both):
+                continue
+            excess = first.loc[both, "l"].astype(int) - bnb.loc[both, "l"].astype(int)
+            rows.append({"W #": int(sid), "library": role, "method": method, "queries both solved": len(both),
+                         "l = proved l*": int((excess == 0).sum()), "mean l - l*": _fmt(excess.mean(), 2),
+                         "max l - l*": int(excess.max()), "below l* (must be 0)": int((excess < 0).sum())})
+    return pd.DataFrame(rows)
+
+
+def table_direct(cells: pd.DataFrame) -> pd.DataFrame:
+    """Direct transcription on the swing-up and over each query set: the l it found, its time to that plan,
+    and the success rate of its starts at that l (each start is one SLSQP run from a random initial plan)."""
+    d = cells[(cells.method == "direct") & (cells.planner.fillna("cold") == "cold")]
+    rows = []
+    for (sid, in_set), g in d.groupby(["system", "in_set"]):
+        stats = [r.settings.get("search_stats", {}) if isinstance(r.settings, dict) else {} for r in g.itertuples()]
+        rates = [st["success_rate"] for st in stats if "success_rate" in st]
+        solved = g[g.solved]
+        rows.append({"W #": int(sid), "queries": "query set" if in_set else "swing-up", "cells": len(g),
+                     "solved": len(solved), "l found": _fmt(solved.l.median(), 1) if len(solved) else "",
+                     "median t_solve (ms)": _fmt(g.t_eff_ms.median(), 1),
+                     "median success rate of starts": _fmt(float(np.median(rates)), 2) if rates else ""})
+    return pd.DataFrame(rows)
+
+
+# ---- scaling families ---------------------------------------------------------------------------
+def _library_m(system_id: int, role: str) -> int | None:
+    """The number of polytopes of a committed library, from its file's metadata (a stored fact)."""
+    import json
+
+    path = library_path(system_id, role)
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as data:
+        return int(json.loads(str(data["meta"])).get("m"))
+
+
+def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
+    """The swing-up cells of the two scaling families, with `family` (library size | horizon) and `size`:
+    library size: a method at its default options on the nested sub-libraries first-M and on the default
+    library itself (m its polytope count), for the methods run on a sub-library; horizon: a method with
+    min_horizon = max_horizon = l (one fixed horizon), on the default library."""
+    c = cells[~cells.in_set]
+    sub = c.library_role.str.match(r"^first-\d+$")
+    on_sub = set(c[sub].method)
+    m_fam = c[(sub | (c.library_role == "default")) & (c.variant_label == "default") & c.method.isin(on_sub)].copy()
+    m_fam["size"] = [_library_m(int(r.system), r.library_role) for r in m_fam.itertuples()]
+    m_fam["family"] = "library size m"
+
+    def fixed(o) -> int | None:
+        return o.get("min_horizon") if o.get("min_horizon", 1) > 1 and o.get("min_horizon") == o.get("max_horizon") \
+            else None
+
+    l_fam = _default(c).copy()
+    l_fam["size"] = l_fam.options.map(fixed)
+    l_fam = l_fam[l_fam["size"].notna() & l_fam.variant.map(lambda v: set(v) <= {"min_horizon", "max_horizon"})]
+    l_fam["family"] = "horizon l"
+    out = pd.concat([m_fam, l_fam], ignore_index=True)
+    out = out[out["size"].notna() & (out.status != "error")]
+    out["censored"] = out.status == "timeout"
+    return out
+
+
+def table_scaling(cells: pd.DataFrame) -> pd.DataFrame:
+    """Per family and method: the fitted exponent (library size, log-log) or rate (horizon, semi-log) of
+    t_solve, with its 95 % bootstrap interval, from the censored fit of `paamp_bench.scaling`."""
+    from .scaling import growth_fit
+
+    f = family_cells(cells)
+    rows = []
+    for (family, method), grp in f.groupby(["family", "method"]):
+        log_size = family.startswith("library")
+        fit = growth_fit(grp.t_eff_ms + SHIFT_MS, grp["size"], grp.system, grp.censored, log_size)
+        what = "exponent: t ~ m^b" if log_size else "rate: t ~ e^(b l)"
+        sizes = sorted(int(x) for x in grp["size"].unique())
+        rows.append({"family": family, "method": method, "fit": what,
+                     "b [95 % interval]": f"{fit.beta:.2f} [{fit.low:.2f}, {fit.high:.2f}]" if fit.ok else
+                     "not identified", "per-step factor": "" if log_size or not fit.ok else f"{np.exp(fit.beta):.2f}",
+                     "sizes": ", ".join(map(str, sizes)), "cells": fit.cells, "censored": fit.censored,
+                     "systems": fit.systems})
     return pd.DataFrame(rows)
 
 
@@ -452,7 +523,8 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "effort": table_effort(cells), "bnb_rules": table_bnb_rules(cells),
             "sts_learning": table_sts_learning(cells), "replanning": table_replanning(every),
             "query_sets": table_query_sets(every), "first_plan_length": table_first_plan_length(every),
-            "decompositions": table_decompositions(cells)}
+            "decompositions": table_decompositions(cells), "scaling": table_scaling(cells),
+            "direct": table_direct(every)}
 
 
 # The report's table sections in order: (table name in tables(), heading, one explanatory paragraph).
@@ -465,10 +537,14 @@ SECTIONS = (
     ("precondition", "The runtime pre-condition (paper Sec. IV-A), beside the paper's configuration", ""),
     ("formulations", "Formulations on the same libraries",
      f"Shifted geometric mean over the systems with a {SHIFT_MS:g} ms shift; an unsolved cell counts at its time "
-     "limit. sts is the paper's configuration (l_max 9). Methods are ranked within their track only: sts answers "
-     "`first plan` (the first admissible walk in its heuristic's order, of any length), the MILP sweeps and bnb "
-     "`minimal horizon` (a plan of the fewest segments, proved by exhausting the shorter horizons)."),
-    ("horizons", "Horizons: proved minimal l (MILPs, bnb) against the l sts found", ""),
+     "limit. sts is the paper's configuration (l_max 9). Methods are ranked within their track only (each "
+     "record states its method's track): `first plan` answers with any admissible plan (sts: the first walk in "
+     "its heuristic's order; bnb-any: the first plan depth-first; layered-any-highs: the first incumbent of the "
+     "layered MILP; direct: transcription on W_d without the library), `minimal horizon` with a plan of the "
+     "fewest segments, proved (the MILP sweeps and bnb by exhausting the shorter horizons, layered-min-highs by "
+     "a zero gap)."),
+    ("horizons", "Horizons: proved minimal l (the minimal-horizon track) against the l each first-plan method found",
+     ""),
     ("support_rows", "Big-M: what the support rows earn",
      "Default big-M carries the rows sum_i lo_i(d) z_si <= d.omega_s <= sum_i hi_i(d) z_si for d in "
      "[I; H(0); H(T)] (see `paamp_bench/builder.py`); `off` is the textbook big-M, same per-row M, same backend."),
@@ -491,9 +567,11 @@ SECTIONS = (
      "(`results/queries/`); an unsolved query counts at its time limit in the shifted geometric mean "
      f"(shift {SHIFT_MS:g} ms). Track `first plan`: any admissible plan; `minimal horizon`: proved minimal."),
     ("first_plan_length", "First plan against minimal horizon on the query sets",
-     "sts (l_max 9) returns the first admissible walk in its heuristic's order; bnb proves the minimal horizon "
-     "l*. On the queries both answer (cold), how often the first plan is already minimal and by how many "
-     "segments it is longer otherwise. A plan shorter than a proved l* would be a bug in one of them."),
+     "The first-plan methods (sts at l_max 9: the first admissible walk in its heuristic's order; bnb-any: the "
+     "first plan depth-first; direct: the first horizon at which a start converges) against bnb's proved "
+     "minimal horizon l*. On the queries both answer (cold), how often the first plan is already minimal and "
+     "by how many segments it is longer otherwise. A library plan shorter than a proved l* would be a bug; "
+     "`direct` plans on W_d itself, without the library, so it may be shorter."),
     ("replanning", "Replanning: one planner across a query set",
      "Each system's committed query set (`results/queries/`: the swing-up, planted queries with a known plan "
      "on W_d, random pairs) answered cold, each query alone on a fresh planner (compiled, graph built, nothing "
@@ -503,6 +581,22 @@ SECTIONS = (
      "lies in the certificate's half-plane with the same 1e-4 margin. `same answer`: status, l and sequence "
      "agree, as they must (only candidates proved infeasible are skipped). Times are medians over the "
      "queries (t_solve, or the time limit if unsolved); the recall of kept nogoods is inside t_solve."),
+    ("direct", "Direct transcription: planning on W_d without a library",
+     "Method `direct` (track first plan): the Bezier parameters of l segments with the boundary, continuity, "
+     "domain box and torque rows at the same samples, SLSQP from random initial plans (30 per horizon), "
+     "l = 1, 2, ... until a start converges to a plan that the verifier accepts. `l found` is the median over "
+     "solved cells (on a query set: over its queries); the success rate is the fraction of the starts at that "
+     "l that converge, run after the timed part. A local solver proves nothing: a horizon at which no start "
+     "converged may still have plans."),
+    ("scaling", "Scaling families: how solve time grows with the library size and the horizon",
+     "Library size: each method at its default options on the nested sub-libraries `first-M` (the first M "
+     "polytopes of the default library in build order, certificate kept; `python -m paamp_bench subset`) and "
+     "on the default library itself. Horizon: one fixed horizon l per cell (min_horizon = max_horizon = l; "
+     "below the minimal horizon the answer is a proof of infeasibility). Fit: log(t_solve + "
+     f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l (rate), by maximum likelihood "
+     "with the timed-out cells right-censored at their limit (a Tobit model; they are neither dropped nor "
+     "counted at the limit), and the 95 % percentile interval over 200 bootstrap resamples of the cells "
+     "within each system (`paamp_bench/scaling.py`). Failed cells are left out. The plot shows the medians."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
      "backward 1; relax off)."),
@@ -638,8 +732,8 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     f = formulation_cells(cells[~cells.in_set])
-    f = f[f.method.map(track) == MINIMAL]
-    q = cells[cells.in_set & (cells.planner == "cold") & (cells.method.map(track) == FIRST_PLAN)]
+    f = f[f.track == MINIMAL]
+    q = cells[cells.in_set & (cells.planner == "cold") & (cells.track == FIRST_PLAN)]
     if f.empty and q.empty:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
@@ -661,6 +755,39 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
 
 
 # ---- the report ------------------------------------------------------------------------------------
+def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
+    """t_solve against library size (log-log) and fixed horizon (semi-log), one line per method and system
+    group; a timed-out cell is drawn hollow at its limit (a lower bound)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    f = family_cells(cells)
+    if f.empty:
+        return None
+    fams = [fam for fam in ("library size m", "horizon l") if fam in set(f.family)]
+    fig, axes = plt.subplots(1, len(fams), figsize=(6.2 * len(fams), 4.2), squeeze=False)
+    for ax, fam in zip(axes[0], fams):
+        g = f[f.family == fam]
+        for i, (method, gm) in enumerate(g.groupby("method")):
+            color = f"C{i}"
+            med = gm.groupby("size").t_eff_ms.median()
+            ax.plot(med.index, med.values, "-", color=color, label=method, lw=1.5)
+            done, cut = gm[~gm.censored], gm[gm.censored]
+            ax.scatter(done["size"], done.t_eff_ms, color=color, s=12, alpha=0.6)
+            ax.scatter(cut["size"], cut.t_eff_ms, facecolors="none", edgecolors=color, s=30, marker="^")
+        ax.set_yscale("log")
+        if fam.startswith("library"):
+            ax.set_xscale("log")
+        ax.set_xlabel(fam + (" (log)" if fam.startswith("library") else ""))
+        ax.set_ylabel("t_solve (ms, log)")
+        ax.set_title(f"{fam}: points are cells, lines medians; hollow = time limit", fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    return _save(fig, out_dir / "scaling.png")
+
+
 def provenance_line(frame: pd.DataFrame) -> str:
     machines = "; ".join(sorted(set(map(str, frame["machine"]))))
     return (f"{len(frame)} current records (git {', '.join(sorted(set(map(str, frame['git_sha']))))}; "
@@ -705,9 +832,12 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
             parts += [_md(t["formulations_detail"]), ""]
     tr, ph = plot_trajectories(cells, plots), plot_phase(cells, facts, plots)
     pp = plot_performance_profile(every, plots)
+    sc = plot_scaling(cells, plots)
     parts += ["## Plots\n"]
     if pp:
         parts += [f"![performance profile](plots/{pp.name})\n"]
+    if sc:
+        parts += [f"![scaling families](plots/{sc.name})\n"]
     for a, b in zip(tr, ph):
         parts += [f"![{a.stem}](plots/{a.name}) ![{b.stem}](plots/{b.name})\n"]
     unstable = cells[~cells.stable]

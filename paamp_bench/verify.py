@@ -7,7 +7,7 @@ tolerances,
 - boundary: |H(0) omega_1 - x0|, |H(T) omega_l - xf| <= TOL_STATE;
 - continuity: |H(T) omega_s - H(0) omega_{s+1}| <= TOL_STATE at every junction;
 - torque at the sample times: |u(t_k, omega_s)| <= u_max + TOL_TORQUE;
-- membership: A_{pi_s} omega_s <= b_{pi_s} + TOL_MEMBER;
+- membership: A_{pi_s} omega_s <= b_{pi_s} + TOL_MEMBER (a library-free plan: the domain box);
 - replay: integrating the pendulum ODE under the planned torque u(t, omega_s),
   segment by segment from the plan's own start state of each segment,
   reproduces x(t) = H(t) omega_s to TOL_REPLAY (relative to the state scale).
@@ -55,12 +55,14 @@ class Verification:
 
 
 def verify_plan(library: PolytopeLibrary, x0, xf, sequence, omegas) -> Verification:
-    """Check a plan against the library, the model and an ODE replay (see module docstring)."""
+    """Check a plan against the library, the model and an ODE replay (see module docstring). With sequence
+    None the plan is library-free (direct transcription): membership is then the system's domain box."""
     system = library.system
     seg = system.segment
+    free = sequence is None  # a library-free plan (direct transcription): checked on W_d and the box
     try:
         W = np.asarray(omegas, dtype=float)
-        seq = [int(i) for i in sequence]
+        seq = list(range(len(W))) if free else [int(i) for i in sequence]
     except (TypeError, ValueError):  # ragged or non-numeric: a malformed plan, not a crash
         W, seq = np.empty((0, 0)), []
     failures: list[str] = []
@@ -70,7 +72,7 @@ def verify_plan(library: PolytopeLibrary, x0, xf, sequence, omegas) -> Verificat
     if not np.all(np.isfinite(W)):
         return Verification(False, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf,
                             ["plan contains NaN or inf"])
-    if any(i < 0 or i >= library.m for i in seq):
+    if not free and any(i < 0 or i >= library.m for i in seq):
         return Verification(False, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf, np.inf,
                             ["plan names a polytope that is not in the library"])
     x0 = np.asarray(x0, float)
@@ -80,7 +82,10 @@ def verify_plan(library: PolytopeLibrary, x0, xf, sequence, omegas) -> Verificat
     boundary = float(max(np.abs(starts[0] - x0).max(), np.abs(ends[-1] - xf).max()))
     continuity = float(np.abs(ends[:-1] - starts[1:]).max()) if len(W) > 1 else 0.0
     sample_torque = float(seg.max_abs_torque(W).max())
-    member = max(float(np.max(library.polytope(i)[0] @ w - library.polytope(i)[1])) for i, w in zip(seq, W))
+    if free:  # no polytope: the domain box is the set the plan must lie in
+        member = float(max(np.max(W - system.box_upper), np.max(system.box_lower - W)))
+    else:
+        member = max(float(np.max(library.polytope(i)[0] @ w - library.polytope(i)[1])) for i, w in zip(seq, W))
     # replay each segment from its own planned start state
     t = np.linspace(0.0, seg.T, 41)
     replay = 0.0
@@ -106,7 +111,8 @@ def verify_plan(library: PolytopeLibrary, x0, xf, sequence, omegas) -> Verificat
         (continuity <= TOL_STATE, f"continuity error {continuity:.2e} > {TOL_STATE:g}"),
         (sample_torque <= system.u_max + TOL_TORQUE,
          f"sample torque {sample_torque:.6f} > u_max {system.u_max:g} + {TOL_TORQUE:g}"),
-        (member <= TOL_MEMBER, f"omega outside its polytope by {member:.2e} > {TOL_MEMBER:g}"),
+        (member <= TOL_MEMBER, f"omega outside its {'domain box' if free else 'polytope'} by {member:.2e} > "
+                               f"{TOL_MEMBER:g}"),
         (replay <= TOL_REPLAY, f"ODE replay error {replay:.2e} > {TOL_REPLAY:g}"),
     ]
     failures = [msg for ok, msg in checks if not ok]

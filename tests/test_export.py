@@ -99,3 +99,25 @@ def test_export_set_writes_an_indexed_collection_that_reads_back(libraries, tmp_
             l, lib.m).argmax(axis=1)
         assert verify_plan(lib, q["x0"], q["xf"], seq, W).ok
     assert "below" in cases and "at" in cases  # both answers are checked
+
+
+def test_exported_layered_model_proves_bnbs_minimal_horizon(libraries, tmp_path):
+    """layered-min-highs over L = 4 layers, written and read back: its optimum uses l* = 3 segments (bnb's
+    proved minimal horizon on system 8), and the used layers are a verified plan."""
+    from formulations import Problem, get_method
+
+    lib = libraries[8]
+    lstar = get_method("bnb").run(Problem(lib, X0, XF, time_limit=120)).l
+    assert main(["export", "--system", "8", "--method", "layered-min-highs", "--horizon", "4",
+                 "--out", str(tmp_path / "layered")]) == 0
+    manifest = json.loads((tmp_path / "layered.mps.json").read_text())
+    assert manifest["kind"] == "layered-milp" and manifest["horizon"] == 4
+    h = _solve_file(tmp_path / "layered.mps")
+    assert h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+    x = np.asarray(h.getSolution().col_value)
+    ended = x[manifest["columns"]["ended"][0]: manifest["columns"]["ended"][1]] > 0.5
+    used = int((~ended).sum())
+    assert used == lstar == 3
+    W = x[: manifest["columns"]["omega"][1]].reshape(4, lib.n)[:used]
+    z = x[manifest["columns"]["z"][0]: manifest["columns"]["z"][1]].reshape(4, lib.m)[:used]
+    assert verify_plan(lib, X0, XF, z.argmax(axis=1), W).ok

@@ -30,6 +30,9 @@ def test_every_registered_method_smoke(name):
     opts = {"prune": False} if name == "sts" else {}
     r = get_method(name).run(problem(handbuilt.two_step, options=opts))
     assert r.status == "solved", r.message
+    if REGISTRY[name].library_free:  # direct transcription plans on W_d: no polytopes to name
+        assert r.verification["ok"] and r.l == 2 and r.sequence == []
+        return
     assert r.verification["ok"] and r.l == 2 and r.sequence == [1, 2]
     assert r.to_json()["segments"][1]["polytope"] == 2
 

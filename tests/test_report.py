@@ -184,6 +184,36 @@ def test_query_set_tables_from_handmade_records(tmp_path):
     assert float(r["median t cold (ms)"]) == 40.0 and float(r["median t warm (ms)"]) == 20.0
     assert float(r["warm/cold"]) == 0.5
     gap = tables(cells)["first_plan_length"].iloc[0]  # queries 0 and 1 solved by both
-    assert (gap["queries both solved"], gap["sts l = proved l*"], gap["max l - l*"]) == (2, 1, 1)
+    assert (gap["queries both solved"], gap["l = proved l*"], gap["max l - l*"]) == (2, 1, 1)
     every = tables(cells)
     assert every["formulations_detail"].empty and every["ii"].empty  # never in the swing-up tables
+
+
+def test_scaling_table_reads_both_families_from_cells():
+    """Cells of the two families, made by hand with t = 2 m (library size) and t = e^(0.5 l) (horizon):
+    the table states exponent 1 and rate 0.5, counts the censored cells, and leaves other cells out."""
+    import pandas as pd
+
+    from paamp_bench.report import _library_m, table_scaling
+
+    rows = []
+    for sid in (3, 8):
+        for role in ("first-50", "first-100", "default"):
+            m = _library_m(sid, role)
+            rows.append(dict(system=sid, method="bnb", library_role=role, variant_label="default", variant={},
+                             options={}, status="solved", t_eff_ms=2.0 * m - 1.0, in_set=False))
+        for L in (2, 4, 6, 8):
+            t = math.exp(0.5 * L) - 1.0
+            status = "timeout" if (sid, L) == (8, 8) else "solved"
+            rows.append(dict(system=sid, method="hull-highs", library_role="default", variant_label=f"h{L}",
+                             variant={"min_horizon": L, "max_horizon": L}, options={"min_horizon": L, "max_horizon": L},
+                             status=status, t_eff_ms=t, in_set=False))
+        rows.append(dict(system=sid, method="bnb", library_role="paper", variant_label="default", variant={},
+                         options={}, status="solved", t_eff_ms=1e6, in_set=False))  # not a family cell
+    assert _library_m(3, "first-50") == 50 and _library_m(3, "default") > 100
+    table = table_scaling(pd.DataFrame(rows)).set_index(["family", "method"])
+    m_row, l_row = table.loc[("library size m", "bnb")], table.loc[("horizon l", "hull-highs")]
+    assert m_row["b [95 % interval]"].startswith("1.00") and m_row["cells"] == 6 and m_row["censored"] == 0
+    assert m_row["sizes"].startswith("50, 100, ")
+    assert l_row["b [95 % interval]"].startswith("0.50") and l_row["censored"] == 1 and l_row["cells"] == 8
+    assert l_row["per-step factor"] == f"{math.exp(0.5):.2f}"
