@@ -25,21 +25,26 @@ Structure the general solvers cannot see, each switchable:
   (needs `graph`).
 - `prefix`: prune when the prefix alone is inadmissible, i.e. its forward
   reachable set from x0 is empty (one small LP, the sequence LP without xf).
-- `backward` (meeting in the middle, R = 1 by default): B_r(j), the states
+- `backward` (meeting in the middle, R = 2 by default): B_r(j), the states
   from which r segments starting in S_j reach xf, kept as an outer polygon
-  (support values in 16 directions of the (q, qd) plane, one LP each, computed
-  lazily per query: `BackwardHull`). A prefix r <= R segments short of l is
-  pruned when its end state cannot lie in the outer polygon of the union of
-  its children's B_r: its sequence LP without xf plus 16 rows, one LP that also
-  does the `prefix` test's work. Measured on the default libraries of systems
-  3, 4, 7, 8: R = 1 cuts t_solve 1.1-3.3x (leaf LPs 7171 -> 754 on system 3);
-  R = 2 prunes little more (on system 3, 1861 nodes against 2054) for 60 % more LPs.
+  (support values in `directions` unit directions of the (q, qd) plane, 64 by
+  default, one LP each, computed lazily per query: `BackwardHull`). A prefix
+  r <= R segments short of l is pruned when its end state cannot lie in the
+  outer polygon of the union of its children's B_r: its sequence LP without xf
+  plus one row per direction, one LP that also does the `prefix` test's work.
+  Measured on the default libraries (swing-up): with R = 1 and 16 directions
+  bnb took 17-81 s on systems 2, 5, 6 and did not finish system 1 in 120 s;
+  with R = 2 and 64 directions 1.2-2.9 s and 94 s (system 1, l = 6 proved):
+  nodes drop 11-16x (system 6: 12 939 -> 1156; 128 directions prune no more,
+  R = 3 prunes little more for 3x the support LPs). On systems 3, 4, 7, 8,
+  whose trees are small, the support LPs of B_2 cost more than they save:
+  0.5-2.4 s against 0.06-1.8 s (the grid's bnb ablation rows measure both).
 All four are sound: each removes only prefixes that no feasible plan of
 length l extends (tests/test_formulations.py: a case that an unsound rule would cut,
 and the `backward` rule's polygons against exact projections).
 
 Leaves (k = l) are decided by the exact sequence LP, which also returns the omegas.
-Options: graph, distance, prefix (True), backward (1), relax (False: measured on systems 3, 4,
+Options: graph, distance, prefix (True), backward (2), directions (64), relax (False: measured on systems 3, 4,
 7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about 100-400 ms
 against about 0.5 ms for a prefix LP, so it is 40-140x slower overall),
 max_horizon (12), min_horizon (1; min = max searches one fixed horizon). Prefix LP results are kept across the horizons of one solve
@@ -141,7 +146,8 @@ class HullRelaxation:
 
 class BackwardHull:
     """The `backward` rule (module docstring): outer polygons of the backward reachable sets, by support
-    functions in DIRECTIONS (16 unit vectors of the (q, qd) plane), computed lazily and kept for the solve.
+    functions in `directions` (that many unit vectors of the (q, qd) plane), computed lazily and kept for
+    the solve.
 
     B_1(j) = H_0 {omega in S_j : H_T omega = xf} for a goal polytope j; B_r(j) = H_0 {omega in S_j :
     H_T omega in P_{r-1}(j)}, where P_{r-1}(j) = {x : d . x <= max_i h_{r-1,i}(d)} over the successors i
@@ -150,24 +156,24 @@ class BackwardHull:
     (the support function of a union's hull is the max of the supports), so every B_r(j) here contains
     the exact one, and a prefix whose end state misses P_r(children) has no completion: pruning is sound."""
 
-    DIRECTIONS = np.array([[np.cos(a), np.sin(a)] for a in np.linspace(0, 2 * np.pi, 16, endpoint=False)])
-
-    def __init__(self, builder: FormulationBuilder, sg: "SearchGraph", xf, stats: dict):
+    def __init__(self, builder: FormulationBuilder, sg: "SearchGraph", xf, stats: dict, directions: int = 64):
         self.builder, self.sg, self.stats = builder, sg, stats
+        angles = np.linspace(0, 2 * np.pi, directions, endpoint=False)
+        self.directions = np.column_stack([np.cos(angles), np.sin(angles)])
         self.xf = np.asarray(xf, float)
         seg = builder.library.system.segment
-        self.C0, self.CT = self.DIRECTIONS @ seg.H0, self.DIRECTIONS @ seg.HT
+        self.C0, self.CT = self.directions @ seg.H0, self.directions @ seg.HT
         self.memo: dict[tuple[int, int], np.ndarray] = {}
         self.h = new_highs()
         self.h.setOptionValue("presolve", "off")
 
     def support(self, r: int, j: int) -> np.ndarray:
-        """h_{r,j} in DIRECTIONS (all -inf if B_r(j) is empty)."""
+        """h_{r,j} in `directions` (all -inf if B_r(j) is empty)."""
         key = (r, j)
         if key not in self.memo:
             sg, seg = self.sg, self.builder.library.system.segment
             A, b = self.builder.library.polytope(j)
-            empty = np.full(len(self.DIRECTIONS), -np.inf)
+            empty = np.full(len(self.directions), -np.inf)
             if r == 1:
                 extra = (np.vstack([seg.HT, -seg.HT]), np.concatenate([self.xf + 1e-9, -self.xf + 1e-9])) \
                     if sg.goals[j] else None
@@ -218,9 +224,10 @@ class BranchAndBound(Formulation):
         Option("graph", "bool", True, "children of pi_k are its mode-graph successors; ends in the boundary sets"),
         Option("distance", "bool", True, "prune when k + graph distance to a goal polytope > l (needs graph)"),
         Option("prefix", "bool", True, "prune a prefix whose forward reachable set from x0 is empty (one LP)"),
-        Option("backward", "int", 1, "prune a prefix r <= backward segments short whose end state misses the "
+        Option("backward", "int", 2, "prune a prefix r <= backward segments short whose end state misses the "
                                         "outer polygon of the states that reach xf in r segments (0: off; needs "
                                         "graph)", minimum=0),
+        Option("directions", "int", 64, "backward: support directions of each outer polygon", minimum=3),
         Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
         Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1),
         MIN_HORIZON,
@@ -252,7 +259,7 @@ class BranchAndBound(Formulation):
                  "pruned_backward": 0}
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
-        backward = BackwardHull(builder, sg, problem.xf, stats) if opts["backward"] > 0 else None
+        backward = BackwardHull(builder, sg, problem.xf, stats, opts["directions"]) if opts["backward"] > 0 else None
         # a prefix's forward reachability from x0 depends on neither l nor xf: shared by the horizons of
         # this solve, and by later queries from the same x0 when a planner keeps the memory
         prefix_ok = problem.recall(self.name).setdefault("prefix_ok", {}).setdefault(

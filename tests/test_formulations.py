@@ -91,8 +91,8 @@ def test_bnb_backward_sets_are_outer_and_prune_only_dead_prefixes(libraries, sid
         A, b = lib.polytope(int(j))
         V = project_polygon(np.vstack([A, seg.HT, -seg.HT]), np.concatenate([b, xf + 1e-9, -xf + 1e-9]), seg.H0)
         h = bh.support(1, int(j))
-        assert np.all(V @ bh.DIRECTIONS.T <= h + 1e-6)
-        np.testing.assert_allclose((V @ bh.DIRECTIONS.T).max(axis=0), h, atol=1e-6)
+        assert np.all(V @ bh.directions.T <= h + 1e-6)
+        np.testing.assert_allclose((V @ bh.directions.T).max(axis=0), h, atol=1e-6)
     ls = {bw: get_method("bnb").run(Problem(lib, x0, xf, time_limit=120, options={"backward": bw})).l
           for bw in (0, 1, 3)}
     assert len(set(ls.values())) == 1 and ls[0] is not None

@@ -105,7 +105,7 @@ def test_bnb_keeps_prefix_facts_per_start_state():
     """bnb's forward reachability of a prefix depends on x0 only: a warm planner asked the same x0
     again solves no prefix LP it solved before, and gives the same proved answer."""
     lib8 = load_library(default_library_path(8), 8)
-    planner = Planner(lib8, "bnb", {})
+    planner = Planner(lib8, "bnb", {"backward": 0})  # every prefix is then checked by its own LP
     first = planner.plan(X0, XF)
     second = planner.plan(X0, XF)
     assert first.status == second.status == "solved" and first.sequence == second.sequence
