@@ -304,7 +304,8 @@ def table_uncut(facts: dict[int, dict | None]) -> pd.DataFrame:
 
 def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
-    sel = c[c.method == "bnb"]
+    fixed = np.array([isinstance(v, dict) and "min_horizon" in v for v in c.variant], dtype=bool)
+    sel = c[(c.method == "bnb").to_numpy(dtype=bool) & ~fixed]  # fixed horizons belong to the scaling family
     sel = sel[sel.system.isin(sel[sel.variant_label != "default"].system.unique())]
     rows = []
     for _, r in sel.sort_values(["system", "variant_label"]).iterrows():
@@ -437,12 +438,18 @@ def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
 
     l_fam = _default(c).copy()
     l_fam["size"] = l_fam.options.map(fixed)
-    l_fam = l_fam[l_fam["size"].notna() & l_fam.variant.map(lambda v: set(v) <= {"min_horizon", "max_horizon"})]
+    only_horizons = np.array([set(v) <= {"min_horizon", "max_horizon"} for v in l_fam.variant], dtype=bool)
+    l_fam = l_fam[l_fam["size"].notna().to_numpy(dtype=bool) & only_horizons]
     l_fam["family"] = "horizon l"
     out = pd.concat([m_fam, l_fam], ignore_index=True)
-    out = out[out["size"].notna() & (out.status != "error")]
+    # an answer (a plan, or a proof that there is none) is timed by its t_solve; a timeout is censored at
+    # its limit; errors and searches that ended without an answer (not_found) are left out
+    out = out[out["size"].notna() & out.status.isin(["solved", "infeasible", "timeout"])].copy()
     out["censored"] = out.status == "timeout"
-    return out
+    out["t_family_ms"] = np.where(out.censored, out.t_eff_ms, out.t_solve_ms.astype(float))
+    # a system seen at one size only says nothing about the growth
+    sizes = out.groupby(["family", "method", "system"])["size"].transform("nunique")
+    return out[sizes >= 2]
 
 
 def table_scaling(cells: pd.DataFrame) -> pd.DataFrame:
@@ -454,7 +461,7 @@ def table_scaling(cells: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for (family, method), grp in f.groupby(["family", "method"]):
         log_size = family.startswith("library")
-        fit = growth_fit(grp.t_eff_ms + SHIFT_MS, grp["size"], grp.system, grp.censored, log_size)
+        fit = growth_fit(grp.t_family_ms + SHIFT_MS, grp["size"], grp.system, grp.censored, log_size)
         what = "exponent: t ~ m^b" if log_size else "rate: t ~ e^(b l)"
         sizes = sorted(int(x) for x in grp["size"].unique())
         rows.append({"family": family, "method": method, "fit": what,
@@ -596,10 +603,12 @@ SECTIONS = (
      f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l (rate), by maximum likelihood "
      "with the timed-out cells right-censored at their limit (a Tobit model; they are neither dropped nor "
      "counted at the limit), and the 95 % percentile interval over 200 bootstrap resamples of the cells "
-     "within each system (`paamp_bench/scaling.py`). Failed cells are left out. The plot shows the medians."),
+     "within each system (`paamp_bench/scaling.py`). An answer, a plan or a proof that there is none, counts at its "
+     "t_solve; failed and not_found cells are left out, and so is a system seen at one size only. The plot "
+     "shows the medians."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
-     "backward 1; relax off)."),
+     "backward 2 with 64 directions; relax off). `backward=1,directions=16` was the default before this round."),
     ("decompositions", "The libraries on the same queries",
      "`default` (method `ellipsoid-band`): IRIS's alternation of cut and maximum-volume inscribed ellipsoid "
      "with the cut made of band rows, at most four per sample, q-interval rows the exact oracle shows are not "
@@ -772,11 +781,14 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
         g = f[f.family == fam]
         for i, (method, gm) in enumerate(g.groupby("method")):
             color = f"C{i}"
-            med = gm.groupby("size").t_eff_ms.median()
-            ax.plot(med.index, med.values, "-", color=color, label=method, lw=1.5)
+            # the default library's size differs a little per system: the line joins the medians of each
+            # family member (the k-th size of every system), drawn at its median size
+            member = gm.groupby("system")["size"].rank(method="dense")
+            med = gm.groupby(member).agg(size=("size", "median"), t=("t_family_ms", "median"))
+            ax.plot(med["size"], med["t"], "-", color=color, label=method, lw=1.5)
             done, cut = gm[~gm.censored], gm[gm.censored]
-            ax.scatter(done["size"], done.t_eff_ms, color=color, s=12, alpha=0.6)
-            ax.scatter(cut["size"], cut.t_eff_ms, facecolors="none", edgecolors=color, s=30, marker="^")
+            ax.scatter(done["size"], done.t_family_ms, color=color, s=12, alpha=0.6)
+            ax.scatter(cut["size"], cut.t_family_ms, facecolors="none", edgecolors=color, s=30, marker="^")
         ax.set_yscale("log")
         if fam.startswith("library"):
             ax.set_xscale("log")

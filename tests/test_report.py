@@ -201,15 +201,22 @@ def test_scaling_table_reads_both_families_from_cells():
         for role in ("first-50", "first-100", "default"):
             m = _library_m(sid, role)
             rows.append(dict(system=sid, method="bnb", library_role=role, variant_label="default", variant={},
-                             options={}, status="solved", t_eff_ms=2.0 * m - 1.0, in_set=False))
+                             options={}, status="solved", t_eff_ms=2.0 * m - 1.0, t_solve_ms=2.0 * m - 1.0,
+                             in_set=False))
         for L in (2, 4, 6, 8):
             t = math.exp(0.5 * L) - 1.0
-            status = "timeout" if (sid, L) == (8, 8) else "solved"
+            status = {(8, 8): "timeout", (3, 2): "infeasible"}.get((sid, L), "solved")
+            # an answer is timed by t_solve (a proof of infeasibility too), a timeout at its limit
             rows.append(dict(system=sid, method="hull-highs", library_role="default", variant_label=f"h{L}",
                              variant={"min_horizon": L, "max_horizon": L}, options={"min_horizon": L, "max_horizon": L},
-                             status=status, t_eff_ms=t, in_set=False))
+                             status=status, t_eff_ms=t if status != "infeasible" else 3e4, t_solve_ms=t, in_set=False))
         rows.append(dict(system=sid, method="bnb", library_role="paper", variant_label="default", variant={},
-                         options={}, status="solved", t_eff_ms=1e6, in_set=False))  # not a family cell
+                         options={}, status="solved", t_eff_ms=1e6, t_solve_ms=1e6, in_set=False))  # not a family cell
+    # a system at one size only, and a cell without an answer: both left out
+    rows.append(dict(system=5, method="bnb", library_role="default", variant_label="default", variant={}, options={},
+                     status="solved", t_eff_ms=1e6, t_solve_ms=1e6, in_set=False))
+    rows.append(dict(system=3, method="bnb", library_role="first-150", variant_label="default", variant={},
+                     options={}, status="error", t_eff_ms=1e6, t_solve_ms=None, in_set=False))
     assert _library_m(3, "first-50") == 50 and _library_m(3, "default") > 100
     table = table_scaling(pd.DataFrame(rows)).set_index(["family", "method"])
     m_row, l_row = table.loc[("library size m", "bnb")], table.loc[("horizon l", "hull-highs")]
