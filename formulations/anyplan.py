@@ -19,10 +19,8 @@ import time
 
 import numpy as np
 
-from paamp_bench.builder import SequenceLP
-
 from .base import FIRST_PLAN, Option, Problem, Stopwatch, register
-from .bnb import BranchAndBound, SearchGraph, _Timeout
+from .bnb import BranchAndBound, PrefixModel, SearchGraph, _Timeout
 
 
 @register
@@ -48,7 +46,7 @@ class BnbAnyPlan(BranchAndBound):
         builder.big_m
         sg = SearchGraph.of(problem, True)
         t_build = build.ms
-        seq_lp = SequenceLP(builder)
+        prefixes = PrefixModel(builder, problem.x0)  # prefix and leaf LPs, edited in place (bnb's)
         stats = {"nodes": 0, "prefix_lps": 0, "leaf_lps": 0, "pruned_distance": 0, "pruned_prefix": 0}
         prefix_ok = problem.recall(self.name).setdefault("prefix_ok", {}).setdefault(
             tuple(float(v) for v in problem.x0), {})
@@ -56,7 +54,7 @@ class BnbAnyPlan(BranchAndBound):
         clock = Stopwatch()
         L = opts["max_horizon"]
         try:
-            found = self._dive(L, sg, opts, seq_lp, problem, deadline, stats, prefix_ok)
+            found = self._dive(L, sg, opts, prefixes, problem, deadline, stats, prefix_ok)
             status = "solved" if found else "infeasible"
             message = ("first plan depth-first (length not proved minimal)" if found else
                        f"tree exhausted: proved that no plan of at most {L} segments exists on this library")
@@ -71,10 +69,10 @@ class BnbAnyPlan(BranchAndBound):
         return res
 
     @staticmethod
-    def _dive(L: int, sg: SearchGraph, opts: dict, seq_lp: SequenceLP, problem: Problem, deadline: float,
+    def _dive(L: int, sg: SearchGraph, opts: dict, prefixes: PrefixModel, problem: Problem, deadline: float,
               stats: dict, prefix_ok: dict):
         """Depth-first over prefixes of length <= L; the first (sequence, omegas) whose LP with xf is feasible."""
-        x0, xf = problem.x0, problem.xf
+        xf = problem.xf
         order = np.lexsort((np.arange(len(sg.dist)), sg.dist))  # closest to a goal first
         rank = np.empty_like(order)
         rank[order] = np.arange(len(order))
@@ -93,14 +91,14 @@ class BnbAnyPlan(BranchAndBound):
                 key = tuple(prefix)
                 if key not in prefix_ok:
                     stats["prefix_lps"] += 1
-                    prefix_ok[key] = seq_lp.solve(prefix, x0, None)[0]
+                    prefix_ok[key] = prefixes.feasible(prefix)
                 if not prefix_ok[key]:
                     stats["pruned_prefix"] += 1
                     continue
             if sg.goals[last]:
                 stats["leaf_lps"] += 1
-                ok, W = seq_lp.solve(prefix, x0, xf)
-                if ok:
+                W = prefixes.plan(prefix, xf)
+                if W is not None:
                     return prefix, W
             if k < L:
                 children = np.flatnonzero(sg.adj[last])

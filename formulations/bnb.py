@@ -43,7 +43,12 @@ All four are sound: each removes only prefixes that no feasible plan of
 length l extends (tests/test_formulations.py: a case that an unsound rule would cut,
 and the `backward` rule's polygons against exact projections).
 
-Leaves (k = l) are decided by the exact sequence LP, which also returns the omegas.
+Leaves (k = l) are decided by the exact sequence LP, which also returns the omegas. Every LP of a
+node (prefix, backward, leaf) is solved on one Highs object edited in place as the search moves
+(`PrefixModel`: a child appends its segment's rows, backtracking deletes them, each solve warm-starts
+from the last basis): on system 1's default library bnb visits 2.3-2.8x the nodes per second of
+loading each LP afresh (20 s runs, old and new code alternating beside another benchmark process).
+The backward sets' support LPs stop at the first solve that proves the set empty.
 Options: graph, distance, prefix (True), backward (2), directions (64), relax (False: measured on systems 3, 4,
 7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about 100-400 ms
 against about 0.5 ms for a prefix LP, so it is 40-140x slower overall),
@@ -60,9 +65,9 @@ import highspy
 import numpy as np
 import scipy.sparse as sp
 
-from paamp_bench.builder import FormulationBuilder, SequenceLP
+from paamp_bench.builder import FormulationBuilder
 from paamp_bench.errors import InputError
-from paamp_bench.lp import PolytopeLP, new_highs, pass_arrays
+from paamp_bench.lp import INF, new_highs, pass_arrays
 
 from .base import Formulation, Option, Problem, Stopwatch, register
 from .milp import MIN_HORIZON, check_horizons, horizons_words
@@ -144,6 +149,105 @@ class HullRelaxation:
         return x[self.model.z_cols]
 
 
+class PrefixModel:
+    """The prefix LP (the sequence LP of pi_1..pi_k from x0 without xf: paper eq. (7), pi fixed) kept in one
+    Highs object and edited in place as the depth-first search moves: a child appends its segment (n
+    columns, its 2 linking rows and its polytope's rows, all taken from the shared builder's blocks),
+    backtracking deletes them, and every solve starts from the basis of the previous one (dual simplex
+    warm start) instead of loading a new model. Extra rows for one solve (the `backward` rule's polygon on
+    the last end state, the leaf's xf rows) are appended and deleted after it."""
+
+    def __init__(self, builder: FormulationBuilder, x0):
+        self.builder, self.n = builder, builder.n
+        self.x0 = np.asarray(x0, dtype=float)
+        self.h = new_highs()
+        # the options of SequenceLP: presolve off, Dantzig pricing, no scaling
+        self.h.setOptionValue("presolve", "off")
+        self.h.setOptionValue("simplex_dual_edge_weight_strategy", 0)
+        self.h.setOptionValue("simplex_scale_strategy", 0)
+        self.col_lo, self.col_hi = (np.asarray(v, dtype=float) for v in builder._box)
+        self.prefix: list[int] = []
+        self.row_ends: list[int] = []  # rows in the model after each segment
+        self.count = 0
+        self._templates: dict = {}
+        self._zeros, self._no_starts = np.zeros(self.n), np.zeros(self.n, dtype=np.int32)
+        self._no_index = np.zeros(0, dtype=np.int32)
+
+    def _template(self, j: int, first: bool) -> tuple:
+        """The rows a segment in polytope j adds: its 2 linking rows (H(0) omega = x0 for the first segment,
+        else continuity with the previous one) and S_j's rows, as CSR pieces with column indices relative
+        to the previous segment's first column (the first segment's own), built once per polytope."""
+        key = (j, first)
+        if key not in self._templates:
+            n = self.n
+            lens, idx, val = self.builder._linking_csr(1 if first else 2, False)
+            skip = 0 if first else int(lens[:2].sum())  # of two segments, the continuity rows are the last two
+            p_lens, p_idx, p_val, b = self.builder._blocks[j]
+            row_len = np.concatenate([lens[-2:], p_lens])
+            starts = np.concatenate([[0], np.cumsum(row_len)[:-1]]).astype(np.int32)
+            indices = np.concatenate([idx[skip:], p_idx + (0 if first else n)]).astype(np.int32)
+            rhs = self.x0 if first else np.zeros(2)
+            self._templates[key] = (starts, indices, np.concatenate([val[skip:], p_val]),
+                                    np.concatenate([rhs, np.full(len(b), -INF)]), np.concatenate([rhs, b]))
+        return self._templates[key]
+
+    def _push(self, j: int) -> None:
+        k, n = len(self.prefix), self.n
+        self.h.addCols(n, self._zeros, self.col_lo, self.col_hi, 0, self._no_starts, self._no_index, self._zeros[:0])
+        starts, indices, values, lower, upper = self._template(j, k == 0)
+        self.h.addRows(len(lower), lower, upper, len(values), starts, indices + (max(k - 1, 0) * n), values)
+        self.prefix.append(int(j))
+        self.row_ends.append((self.row_ends[-1] if self.row_ends else 0) + len(lower))
+
+    def _pop(self) -> None:
+        k, n = len(self.prefix) - 1, self.n
+        r0, r1 = (self.row_ends[k - 1] if k else 0), self.row_ends[k]
+        self.h.deleteRows(r1 - r0, np.arange(r0, r1, dtype=np.int32))
+        self.h.deleteCols(n, np.arange(k * n, (k + 1) * n, dtype=np.int32))
+        self.prefix.pop()
+        self.row_ends.pop()
+
+    def _sync(self, prefix: list[int]) -> None:
+        common = 0
+        while common < min(len(prefix), len(self.prefix)) and prefix[common] == self.prefix[common]:
+            common += 1
+        while len(self.prefix) > common:
+            self._pop()
+        for j in prefix[common:]:
+            self._push(j)
+
+    def feasible(self, prefix: list[int], C: np.ndarray | None = None, upper: np.ndarray | None = None,
+                 lower: np.ndarray | None = None) -> bool:
+        """Whether the prefix's LP is feasible, with lower <= C x_end <= upper on its end state
+        x_end = H(T) omega_k if C is given (lower None: -inf). Anything but a proved infeasibility counts
+        as feasible, so that a failed solve never prunes."""
+        self._sync(prefix)
+        extra = 0
+        if C is not None:
+            k, n = len(prefix) - 1, self.n
+            extra = C.shape[0]
+            lo = np.full(extra, -INF) if lower is None else np.asarray(lower, dtype=float)
+            self.h.addRows(extra, lo, np.asarray(upper, dtype=float), extra * n,
+                           (np.arange(extra) * n).astype(np.int32),
+                           np.tile(np.arange(k * n, (k + 1) * n, dtype=np.int32), extra), C.ravel())
+        self.h.run()
+        self.count += 1
+        self.status = self.h.getModelStatus()
+        if extra:
+            r0 = self.row_ends[-1]
+            self.h.deleteRows(extra, np.arange(r0, r0 + extra, dtype=np.int32))
+        return self.status != highspy.HighsModelStatus.kInfeasible
+
+    def plan(self, prefix: list[int], xf) -> np.ndarray | None:
+        """The omegas (k, n) of the prefix's LP with H(T) omega_k = xf when it is solved to optimality
+        (the leaf test: the full sequence LP), else None."""
+        xf = np.asarray(xf, dtype=float)
+        self.feasible(prefix, self.builder.HT, xf, xf)
+        if self.status != highspy.HighsModelStatus.kOptimal:
+            return None
+        return np.asarray(self.h.getSolution().col_value).reshape(len(prefix), self.n)
+
+
 class BackwardHull:
     """The `backward` rule (module docstring): outer polygons of the backward reachable sets, by support
     functions in `directions` (that many unit vectors of the (q, qd) plane), computed lazily and kept for
@@ -164,8 +268,11 @@ class BackwardHull:
         seg = builder.library.system.segment
         self.C0, self.CT = self.directions @ seg.H0, self.directions @ seg.HT
         self.memo: dict[tuple[int, int], np.ndarray] = {}
+        self.prefixes: PrefixModel | None = None
+        self.unions: dict[tuple[int, bytes], np.ndarray | None] = {}
         self.h = new_highs()
         self.h.setOptionValue("presolve", "off")
+        self._cols = np.arange(builder.n, dtype=np.int32)
 
     def support(self, r: int, j: int) -> np.ndarray:
         """h_{r,j} in `directions` (all -inf if B_r(j) is empty)."""
@@ -184,35 +291,57 @@ class BackwardHull:
             if extra is None:
                 self.memo[key] = empty
             else:
-                lp = PolytopeLP(np.vstack([A, extra[0]]), np.concatenate([b, extra[1]]))
-                h = lp.support(self.C0)
-                self.stats["backward_lps"] += len(h)
-                self.memo[key] = h if np.all(np.isfinite(h)) else empty
+                self.memo[key] = self._supports(np.vstack([A, extra[0]]), np.concatenate([b, extra[1]]))
         return self.memo[key]
 
-    def union(self, r: int, polytopes: np.ndarray) -> np.ndarray | None:
-        """max_i h_{r,i} over the polytopes (the outer polygon of their union), None if all are empty."""
-        if not len(polytopes):
-            return None
-        c = np.max([self.support(r, int(i)) for i in polytopes], axis=0)
-        return None if np.all(c == -np.inf) else c
+    def _supports(self, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """max over {A omega <= b} of d . H(0) omega for every direction d, on one reused Highs object whose
+        costs change per direction (the previous optimum stays a primal feasible start). All -inf as soon
+        as a solve proves the set empty (the set does not depend on the direction: measured on system 8's
+        default library this skips 19 of every 20 support LPs); +inf, which prunes nothing, for a direction
+        whose solve ends otherwise."""
+        n = A.shape[1]
+        pass_arrays(self.h, np.zeros(n), sp.csr_matrix(A), np.full(len(b), -INF), b, np.full(n, -INF),
+                    np.full(n, INF))
+        self.h.changeObjectiveSense(highspy.ObjSense.kMaximize)
+        values = np.full(len(self.C0), np.inf)
+        for d, c in enumerate(self.C0):
+            self.h.changeColsCost(n, self._cols, c)
+            self.h.run()
+            self.stats["backward_lps"] += 1
+            status = self.h.getModelStatus()
+            if status == highspy.HighsModelStatus.kInfeasible:
+                return np.full(len(self.C0), -np.inf)
+            if status == highspy.HighsModelStatus.kOptimal:
+                values[d] = self.h.getInfo().objective_function_value
+        return values
 
-    def may_complete(self, prefix: list[int], children: np.ndarray, r: int, x0) -> bool:
-        """Whether the prefix (feasible from x0) can end in P_r(children) (one LP); False proves that no
+    def union(self, r: int, polytopes: np.ndarray) -> np.ndarray | None:
+        """max_i h_{r,i} over the polytopes (the outer polygon of their union), None if all are empty; kept
+        per (r, polytope set), which depends on the node's last polytope and r only."""
+        key = (r, np.asarray(polytopes, dtype=np.int64).tobytes())
+        if key not in self.unions:
+            if not len(polytopes):
+                self.unions[key] = None
+            else:
+                c = np.max([self.support(r, int(i)) for i in polytopes], axis=0)
+                self.unions[key] = None if np.all(c == -np.inf) else c
+        return self.unions[key]
+
+    def may_complete(self, prefix: list[int], children: np.ndarray, r: int, x0,
+                     prefixes: PrefixModel | None = None) -> bool:
+        """Whether the prefix (feasible from x0) can end in P_r(children) (one LP: the prefix's LP plus a row
+        per direction on its end state, in `prefixes` or a model of this x0 kept here); False proves that no
         completion by r more segments through the children exists."""
         c = self.union(r, children)
         if c is None:
             return False
-        model = self.builder.sequence_lp(prefix, x0, None)
-        n, k = self.builder.n, len(prefix)
-        T = np.zeros((len(c), k * n))
-        T[:, (k - 1) * n:] = self.CT
-        A = sp.vstack([model.A, sp.csr_matrix(T)]).tocsr()
-        pass_arrays(self.h, model.c, A, np.concatenate([model.row_lo, np.full(len(c), -np.inf)]),
-                    np.concatenate([model.row_hi, c + 1e-7]), model.col_lo, model.col_hi)
-        self.h.run()
+        if prefixes is None:
+            if self.prefixes is None or not np.array_equal(self.prefixes.x0, np.asarray(x0, dtype=float)):
+                self.prefixes = PrefixModel(self.builder, x0)
+            prefixes = self.prefixes
         self.stats["backward_node_lps"] += 1
-        return self.h.getModelStatus() != highspy.HighsModelStatus.kInfeasible
+        return prefixes.feasible(prefix, self.CT, c + 1e-7)
 
 
 @register
@@ -253,7 +382,7 @@ class BranchAndBound(Formulation):
         sg = SearchGraph.of(problem, opts["graph"])
         t_build = build.ms
 
-        seq_lp = SequenceLP(builder)
+        prefixes = PrefixModel(builder, problem.x0)  # the prefix, backward and leaf LPs, edited in place
         stats = {"nodes": 0, "relaxation_lps": 0, "prefix_lps": 0, "leaf_lps": 0, "pruned_distance": 0,
                  "pruned_prefix": 0, "pruned_relaxation": 0, "backward_lps": 0, "backward_node_lps": 0,
                  "pruned_backward": 0}
@@ -276,7 +405,7 @@ class BranchAndBound(Formulation):
                 relax = HullRelaxation(builder, l, problem.x0, problem.xf)
                 t_build += bc.ms
             try:
-                solution = self._search(l, sg, opts, relax, seq_lp, problem, deadline, stats, prefix_ok, backward)
+                solution = self._search(l, sg, opts, relax, problem, deadline, stats, prefix_ok, backward, prefixes)
             except _Timeout:
                 per_horizon.append({"l": l, "status": "timeout", "t_solve_ms": hc.ms,
                                     "nodes": stats["nodes"] - nodes_before})
@@ -307,6 +436,20 @@ class BranchAndBound(Formulation):
         return res
 
     @staticmethod
+    def _next(l: int, prefix: list[int], sg: "SearchGraph", opts: dict) -> np.ndarray:
+        """Mask of the polytopes segment k + 1 may use after the prefix (row k of `_allowed`)."""
+        k = len(prefix)
+        if k == 0:
+            mask = sg.starts.copy()
+        else:
+            mask = sg.adj[prefix[-1]].copy() if opts["graph"] else np.ones(len(sg.starts), dtype=bool)
+        if opts["distance"]:
+            mask &= sg.dist <= (l - 1 - k)
+        if k == l - 1:
+            mask &= sg.goals
+        return mask
+
+    @staticmethod
     def _allowed(l: int, prefix: list[int], sg: "SearchGraph", opts: dict) -> np.ndarray:
         """(l, m) mask of the polytopes each segment may still use, given the prefix."""
         adj, starts, goals, dist = sg.adj, sg.starts, sg.goals, sg.dist
@@ -329,8 +472,8 @@ class BranchAndBound(Formulation):
             frontier = adj[mask].any(axis=0) if opts["graph"] else np.ones(m, dtype=bool)
         return allowed
 
-    def _search(self, l: int, sg: "SearchGraph", opts: dict, relax, seq_lp, problem: Problem, deadline: float,
-                stats: dict, prefix_ok: dict, backward: "BackwardHull | None" = None):
+    def _search(self, l: int, sg: "SearchGraph", opts: dict, relax, problem: Problem, deadline: float,
+                stats: dict, prefix_ok: dict, backward: "BackwardHull | None", prefixes: PrefixModel):
         """Depth-first over prefixes of length <= l; the first feasible leaf's (sequence, omegas), or None."""
         x0, xf, dist = problem.x0, problem.xf, sg.dist
         stack: list[list[int]] = [[]]
@@ -342,8 +485,8 @@ class BranchAndBound(Formulation):
             k = len(prefix)
             if k == l:
                 stats["leaf_lps"] += 1
-                ok, W = seq_lp.solve(prefix, x0, xf)
-                if ok:
+                W = prefixes.plan(prefix, xf)
+                if W is not None:
                     return prefix, W
                 continue
             if k > 0 and opts["distance"] and k - 1 + dist[prefix[-1]] > l - 1:
@@ -354,15 +497,16 @@ class BranchAndBound(Formulation):
                 key = tuple(prefix)
                 if key not in prefix_ok:  # a prefix's forward reachability does not depend on l
                     stats["prefix_lps"] += 1
-                    prefix_ok[key] = seq_lp.solve(prefix, x0, None)[0]
+                    prefix_ok[key] = prefixes.feasible(prefix)
                 if not prefix_ok[key]:
                     stats["pruned_prefix"] += 1
                     continue
-            allowed = self._allowed(l, prefix, sg, opts)
-            children = np.flatnonzero(allowed[k])
+            # the hull relaxation needs every segment's allowed set; the other rules only the next one's
+            allowed = self._allowed(l, prefix, sg, opts) if relax is not None else None
+            children = np.flatnonzero(allowed[k] if allowed is not None else self._next(l, prefix, sg, opts))
             if len(children) == 0:
                 continue
-            if near_end and k > 0 and not backward.may_complete(prefix, children, l - k, x0):
+            if near_end and k > 0 and not backward.may_complete(prefix, children, l - k, x0, prefixes):
                 stats["pruned_backward"] += 1
                 continue
             if relax is not None:

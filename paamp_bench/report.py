@@ -408,6 +408,39 @@ def table_direct(cells: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+PEERS = ("gcs-gcsopt-milp", "gcs-gcsopt", "gcs-drake")
+
+
+def table_peers(cells: pd.DataFrame) -> pd.DataFrame:
+    """The graphs of convex sets beside bnb, the fastest MILP of the minimal-horizon track and direct
+    transcription, on the swing-up and the default library: per system and method its answer, the
+    relaxations' lower bound on l (gcs), t_solve and t_build apart, and the graph of the last horizon."""
+    c = _default(cells)
+    c = c[c.variant_label == "default"]
+    rows = []
+    for sid, g in c.groupby("system"):
+        exact = g[(g.track == "minimal horizon") & ~g.method.isin(("bnb",) + PEERS) & g.solved]
+        picks = [("bnb", g[g.method == "bnb"])]
+        if len(exact):
+            picks.append(("best MILP here", exact.loc[[exact.t_eff_ms.idxmin()]]))
+        picks += [(m, g[g.method == m]) for m in PEERS + ("direct",)]
+        for what, sel in picks:
+            if not len(sel):
+                continue
+            r = sel.iloc[0]
+            stats = r.settings.get("search_stats", {}) if isinstance(r.settings, dict) else {}
+            size = r.model_size if isinstance(r.model_size, dict) else {}
+            rows.append({"W #": int(sid), "method": r.method if what == r.method else f"{what}: {r.method}",
+                         "track": r.track, "status": r.status, "l": _fmt(r.l, 0) if r.solved else "",
+                         "lower bound on l": stats.get("lower_bound", "") if r.method in PEERS[1:] else "",
+                         "t_solve (ms)": _time(r), "t_build (ms)": _fmt(r.t_build_ms, 1),
+                         "graph (vertices / edges)": f"{size['vertices']} / {size['edges']}"
+                         if "vertices" in size else "",
+                         "horizons L tried": " ".join(f"{h['l']}:{h['status']}" for h in r.per_horizon)
+                         if r.method in PEERS and isinstance(r.per_horizon, list) else ""})
+    return pd.DataFrame(rows)
+
+
 # ---- scaling families ---------------------------------------------------------------------------
 def _library_m(system_id: int, role: str) -> int | None:
     """The number of polytopes of a committed library, from its file's metadata (a stored fact)."""
@@ -531,7 +564,7 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "sts_learning": table_sts_learning(cells), "replanning": table_replanning(every),
             "query_sets": table_query_sets(every), "first_plan_length": table_first_plan_length(every),
             "decompositions": table_decompositions(cells), "scaling": table_scaling(cells),
-            "direct": table_direct(every)}
+            "direct": table_direct(every), "peers": table_peers(cells)}
 
 
 # The report's table sections in order: (table name in tables(), heading, one explanatory paragraph).
@@ -595,6 +628,17 @@ SECTIONS = (
      "solved cells (on a query set: over its queries); the success rate is the fraction of the starts at that "
      "l that converge, run after the timed part. A local solver proves nothing: a horizon at which no start "
      "converged may still have plans."),
+    ("peers", "The field's peers: graphs of convex sets on the same libraries",
+     "Drake's and gcsopt's graphs of convex sets (`formulations/gcs.py`, optional extra `peers`) on the layered "
+     "graph of the swing-up: a vertex per layer and polytope on some start-to-goal walk of at most L segments of "
+     "the mode graph, continuity on the edges, cost 1 per segment, swept L = 1, 2, ... as the MILPs are. "
+     "gcs-gcsopt-milp solves the exact MILP (binary flows, HiGHS); gcs-gcsopt and gcs-drake the convex "
+     "relaxation (Clarabel) and round it (up to 10 sampled paths, each path's convex restriction solved): an "
+     "infeasible relaxation proves that no plan of at most L segments exists, a feasible one bounds l from "
+     "below, and a failed rounding (`unrounded`) proves nothing. t_build is the graph's construction (for gcsopt "
+     "also its conversion to a conic program); every solver runs single-threaded with the cell's time limit "
+     "(120 s, extended tier). `horizons L tried` lists each horizon's outcome. bnb, the fastest MILP of the "
+     "minimal-horizon track and direct transcription are the same run's records."),
     ("scaling", "Scaling families: how solve time grows with the library size and the horizon",
      "Library size: each method at its default options on the nested sub-libraries `first-M` (the first M "
      "polytopes of the default library in build order, certificate kept; `python -m paamp_bench subset`) and "

@@ -14,6 +14,7 @@ from formulations import REGISTRY, Problem, get_method
 from paamp_bench.builder import FormulationBuilder, effort
 from paamp_bench.errors import InputError
 from paamp_bench.lp import chebyshev_ball, new_highs, pass_arrays
+from paamp_bench.verify import verify_plan
 
 EXACT = ["bigm-highs", "hull-highs", "bigm-graph-highs", "hull-graph-highs", "bigm-scip", "hull-scip",
          "bigm-ortools-highs", "gdp-bigm-highs", "gdp-hull-highs", "bnb", "external"]
@@ -114,6 +115,64 @@ def test_bnb_backward_sets_are_outer_and_prune_only_dead_prefixes(libraries, sid
             pruned += 1
             assert not any(lp.solve(prefix + [int(j)], x0, xf)[0] for j in children)
     assert pruned == 5
+
+
+def _fresh_polygon_lp(builder, prefix, x0, C, c) -> bool:
+    """The prefix's sequence LP (no xf) plus C omega_k <= c, loaded fresh: feasible?"""
+    import highspy
+
+    from paamp_bench.lp import new_highs, pass_arrays
+
+    m = builder.sequence_lp(prefix, x0, None)
+    T = np.zeros((len(c), len(prefix) * builder.n))
+    T[:, (len(prefix) - 1) * builder.n:] = C
+    h = new_highs()
+    h.setOptionValue("presolve", "off")
+    pass_arrays(h, m.c, sp.vstack([m.A, sp.csr_matrix(T)]).tocsr(), np.concatenate([m.row_lo, np.full(len(c), -np.inf)]),
+                np.concatenate([m.row_hi, c]), m.col_lo, m.col_hi)
+    h.run()
+    return h.getModelStatus() != highspy.HighsModelStatus.kInfeasible
+
+
+@pytest.mark.parametrize("sid", [2, 7])
+def test_bnb_prefix_model_edited_in_place_agrees_with_fresh_sequence_lps(libraries, sid):
+    """PrefixModel (rows appended and deleted as a depth-first search moves, warm-started) gives the same
+    answer as a freshly loaded LP on every prefix of a depth-first walk of the mode graph: the prefix LP,
+    the prefix LP with polygon rows on its end state (the backward rule's test), and the leaf LP with xf,
+    whose omegas must verify."""
+    from formulations.bnb import PrefixModel, SearchGraph
+    from paamp_bench.builder import SequenceLP
+
+    lib = libraries[sid]
+    x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
+    sg = SearchGraph.of(Problem(lib, x0, xf), True)
+    builder = FormulationBuilder(lib)
+    fresh, model = SequenceLP(builder), PrefixModel(builder, x0)
+    rng = np.random.default_rng(sid)
+    angles = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    C = np.column_stack([np.cos(angles), np.sin(angles)]) @ builder.HT  # directions . end state, on omega_k
+    stack, seen, answers = [[int(s)] for s in np.flatnonzero(sg.starts)[:4]], 0, {"prefix": set(), "polygon": set()}
+    while stack and seen < 150:
+        prefix = stack.pop()
+        seen += 1
+        ok, W = fresh.solve(prefix, x0, None)
+        assert model.feasible(prefix) == ok, prefix
+        answers["prefix"].add(ok)
+        if not ok:
+            continue
+        # a polygon about the prefix's end state (feasible), or one cut back by up to 0.5 (often infeasible)
+        c = C @ W[-1] + (1e-3 if seen % 2 else -rng.uniform(0.0, 0.5, len(C)))
+        inside = _fresh_polygon_lp(builder, prefix, x0, C, c)
+        assert model.feasible(prefix, C, c) == inside, prefix
+        answers["polygon"].add(inside)
+        leaf_ok = fresh.solve(prefix, x0, xf)[0]
+        W_leaf = model.plan(prefix, xf)
+        assert (W_leaf is not None) == leaf_ok, prefix
+        if leaf_ok:
+            assert verify_plan(lib, x0, xf, prefix, W_leaf.tolist()).ok
+        if len(prefix) < 5:
+            stack += [prefix + [int(j)] for j in rng.permutation(np.flatnonzero(sg.adj[prefix[-1]]))[:3]]
+    assert answers == {"prefix": {True, False}, "polygon": {True, False}}  # every answer was exercised
 
 
 @pytest.mark.parametrize("sid", [3, 8])
