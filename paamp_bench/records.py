@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import math
@@ -259,14 +260,33 @@ def core_files() -> list[str]:
 
 
 def method_code_files(method_cls: type) -> tuple[str, ...]:
-    """The core plus the formulation modules of the method's class hierarchy (gdp's includes milp's)."""
+    """The core, the formulation modules of the method's class hierarchy (gdp's includes milp's), every
+    formulation module those import (bnb imports milp's horizon helpers), transitively, and
+    the modules the class declares in `code_files`."""
     own = []
     for cls in method_cls.__mro__:
         module = typing.cast(types.ModuleType, __import__(cls.__module__, fromlist=["_"]))
         path = Path(getattr(module, "__file__", "") or "")
         if path.is_file() and path.resolve().parent == (ROOT / "formulations").resolve() and path.name != "base.py":
             own.append(f"formulations/{path.name}")
-    return tuple(sorted(set(core_files()) | set(own) | set(getattr(method_cls, "code_files", ()))))
+    return tuple(sorted(set(core_files()) | _with_imports(own) | set(getattr(method_cls, "code_files", ()))))
+
+
+def _with_imports(files: typing.Iterable[str]) -> set[str]:
+    """The formulation modules and the formulation modules they import by relative import, transitively."""
+    todo, seen = list(files), set()
+    while todo:
+        rel = todo.pop()
+        path = CODE_ROOT / rel
+        if rel in seen or not path.is_file():
+            continue
+        seen.add(rel)
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module:
+                name = f"formulations/{node.module.split('.')[0]}.py"
+                if name != "formulations/base.py":  # the base is in the core
+                    todo.append(name)
+    return seen
 
 
 def hash_files(files: typing.Iterable[str]) -> str:

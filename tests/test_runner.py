@@ -103,6 +103,10 @@ def test_editing_one_formulation_reruns_its_cells_only(tiny_run, tmp_path, monke
         f.write("\n# an edit that changes no number\n")
     counts = run_grid(expand(TINY), work, workers=1, progress=False)
     assert counts["ran"] == 2 and counts["skipped"] == 4  # bnb's two repeats only
+    with open(code / "formulations" / "milp.py", "a") as f:  # bnb imports its horizon helpers, outside its classes
+        f.write("\n# an edit to a module bnb imports\n")
+    counts = run_grid(expand(TINY), work, workers=1, progress=False)
+    assert counts["ran"] == 2 and counts["skipped"] == 4  # bnb's cells only
     with open(code / "paamp_bench" / "report.py", "a") as f:
         f.write("\n# presentation: changes no record\n")
     assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 0
