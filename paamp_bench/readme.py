@@ -55,6 +55,8 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             "**Replanning: one planner across each system's query set** (cold: each query alone; warm: the set "
             "in order through one planner that keeps its nogoods)", "", _md(tables["replanning"]), "",
             "**The libraries on the same queries**", "", _md(tables["decompositions"]), "",
+            "**The field's peers: graphs of convex sets** (Drake, gcsopt; extended tier, 120 s; beside bnb, the "
+            "fastest MILP and direct transcription on the swing-up)", "", _md(tables["peers"]), "",
             "**Scaling families** (exponent of t_solve in the library size m, rate per segment of fixed horizon "
             "l; censored fit, 95 % bootstrap interval)", "", _md(tables["scaling"]), "",
             f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
