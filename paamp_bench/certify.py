@@ -343,14 +343,34 @@ def fast_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
     """exact_torque_range by one-dimensional branch-and-bound on q(t): the same extremes within `tol`
     (Nm), with a handful of slice LPs per time instead of the whole shadow. Returns (range, LPs)."""
     seg = system.segment
-    p = seg.pendulum
     times = seg.sample_times if times is None else np.asarray(times, dtype=float)
+    out = np.empty((4, len(times)))
+    lps = 0
+    for k, extremes, n in _extremes_by_time(system, A, b, times, tol):
+        out[:, k] = extremes
+        lps += n
+    return TorqueRange(times, out[0], out[1], out[2], out[3]), lps
+
+
+def torque_within(system: System, A: np.ndarray, b: np.ndarray, limit: float, tol: float = 1e-9) -> bool:
+    """Whether fast_torque_range(system, A, b).worst <= limit, stopping at the first sample time above
+    it: the times are solved in the same order on the same warm solver, so every time solved gives the
+    value fast_torque_range gives, and the answer is the same (a ValueError of the oracle propagates)."""
+    for _, (u_hi, _, u_lo, _), _ in _extremes_by_time(system, A, b, system.segment.sample_times, tol):
+        if not max(u_hi, -u_lo) <= limit:
+            return False
+    return True
+
+
+def _extremes_by_time(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray, tol: float):
+    """Per time t_k in order: (k, (max u, its q, min u, its q) over P, LPs solved)."""
+    seg = system.segment
+    p = seg.pendulum
     H, G = seg.q_rows(times), seg.qdd_rows(times)
     box = PolytopeLP(A, b)
     qlo, qhi = box.ranges(H)
-    lps = 2 * len(times)
+    yield_lps = 2 * len(times)  # the range LPs, counted with the first time
     sl = SliceLP(A, b)
-    out = np.empty((4, len(times)))
     for k in range(len(times)):
         # pull the ends in by 1e-8 of the range: the range LPs are exact only to the solver's feasibility
         # tolerance, and at the very ends the slice LP can then be infeasible (F is Lipschitz there,
@@ -366,17 +386,16 @@ def fast_torque_range(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
             try:
                 sl.set_direction(H[k], G[k])
                 # min u = -max(-I qdd - G sin q) = -max(I (-qdd) + G sin(-q)): the same search on (-q, -qdd)
-                out[0, k], out[1, k], n1 = _slice_max(sl.value, lo, hi, p.inertia, p.gravity_torque, tol)
+                u_hi, th_hi, n1 = _slice_max(sl.value, lo, hi, p.inertia, p.gravity_torque, tol)
                 sl.set_direction(-H[k], -G[k])
                 v, th, n2 = _slice_max(sl.value, -hi, -lo, p.inertia, p.gravity_torque, tol)
             except ValueError:
                 if rel == 1e-6:
                     raise
                 continue
-            out[2, k], out[3, k] = -v, -th
-            lps += n1 + n2
+            yield k, (u_hi, th_hi, -v, -th), yield_lps + n1 + n2
+            yield_lps = 0
             break
-    return TorqueRange(times, out[0], out[1], out[2], out[3]), lps
 
 
 # ---- the stored certificate (paamp_bench/certificate.py checks it) -----------------------------------

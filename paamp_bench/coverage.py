@@ -47,11 +47,31 @@ def reference_sample(system: System, count: int, region: str = "all", seed: int 
     while sum(len(k) for k in kept) < count:
         pts = lo + (hi - lo) * rng.random((batch, system.n))
         drawn += batch
-        ok = system.feasible(pts)
+        pts = pts[_may_be_feasible(system, pts)]
+        ok = system.feasible(pts)  # the exact membership test decides, on the few points left
         if region == "xf":
             ok &= np.abs(_end_state(system, pts)[:, 0] - XF_DEFAULT[0]) <= NEAR[0]
         kept.append(pts[ok])
     return np.vstack(kept)[:count], drawn
+
+
+def _may_be_feasible(system: System, pts: np.ndarray, slack: float = 1e-9) -> np.ndarray:
+    """A necessary condition for `system.feasible`: |u(t_k)| <= u_max (1 + slack) at each sample time,
+    tested one time at a time on the points still in (a cascade: one time rejects most of the box,
+    so the whole test costs a few vector products instead of d). The slack is far above the rounding
+    by which this per-time product can differ from the feasibility test's matrix product, so no point
+    of W_d is dropped and the sample is exactly the one the plain test draws."""
+    seg = system.segment
+    inertia, gravity = seg.pendulum.inertia, seg.pendulum.gravity_torque
+    limit = system.u_max * (1.0 + slack)
+    alive = np.arange(len(pts))
+    for k in np.argsort(-np.abs(seg.sample_qdd_rows).sum(axis=1)):  # the most restrictive times first
+        sub = pts[alive]
+        u = inertia * (sub @ seg.sample_qdd_rows[k]) + gravity * np.sin(sub @ seg.sample_q_rows[k])
+        alive = alive[np.abs(u) <= limit]
+    keep = np.zeros(len(pts), dtype=bool)
+    keep[alive] = True
+    return keep
 
 
 def reference_path(system_id: int) -> Path:

@@ -327,16 +327,16 @@ def prune_rows(system: System, A: np.ndarray, b: np.ndarray, candidates: np.ndar
     (`certify.fast_torque_range`, the counter-example oracle) within `limit` at every sample. The
     polytope only grows; each step is proved by the oracle, and the stored certificate proves the
     result again on load."""
-    from .certify import fast_torque_range
+    from .certify import torque_within
 
     keep = np.ones(len(b), dtype=bool)
     for i in candidates:
         keep[i] = False
         try:
-            worst = fast_torque_range(system, A[keep], b[keep])[0].worst
+            within = torque_within(system, A[keep], b[keep], limit)
         except ValueError:  # an LP of the oracle failed (a very thin polytope): not proved, keep the row
-            worst = np.inf
-        if not worst <= limit:
+            within = False
+        if not within:
             keep[i] = True
     return A[keep], b[keep]
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import paamp_bench.coverage as coverage_module
 from paamp_bench.coverage import NEAR, coverage, load_reference, reference_sample
 from paamp_bench.library import library_stats
 from paamp_bench.systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
@@ -19,6 +20,25 @@ def test_reference_points_are_in_w_d_and_in_their_region(region):
     if region == "xf":
         end = pts @ s.segment.HT.T
         assert np.all(np.abs(end - XF_DEFAULT) <= np.array(NEAR) + 1e-12)
+
+
+@pytest.mark.parametrize("system_id", [1, 5, 8])
+def test_cascade_filter_keeps_every_point_of_w_d_and_the_sample_unchanged(system_id, monkeypatch):
+    """The per-time cascade is a necessary condition: it keeps every feasible box point, and the
+    rejection sample is bit for bit the one the plain membership test draws."""
+    s = SYSTEMS[system_id]
+    rng = np.random.default_rng(system_id)
+    pts = s.box_lower + (s.box_upper - s.box_lower) * rng.random((300_000, s.n))
+    # and the committed reference points, all in W_d
+    ref = load_reference(s)["all"][:200]
+    kept = coverage_module._may_be_feasible(s, np.vstack([pts, ref]))
+    feasible = s.feasible(np.vstack([pts, ref]))
+    assert np.all(kept[feasible]) and feasible[-200:].all()
+    assert kept[:-200].mean() < 0.2  # it does reject most of the box
+    new = reference_sample(s, 40, "xf", seed=5, batch=100_000)
+    monkeypatch.setattr(coverage_module, "_may_be_feasible", lambda _s, p: np.ones(len(p), dtype=bool))
+    old = reference_sample(s, 40, "xf", seed=5, batch=100_000)
+    assert np.array_equal(new[0], old[0]) and new[1] == old[1]
 
 
 def test_reference_is_uniform_on_w_d():

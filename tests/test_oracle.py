@@ -83,3 +83,23 @@ def test_branch_and_bound_oracle_equals_the_shadow_oracle_with_fewer_lps(librari
         w = worst_point(s, A, b, times[k], fast.theta_hi[k])
         assert s.segment.torque(w, times[k:k + 1])[0] == pytest.approx(fast.u_hi[k], abs=1e-6)
         assert lps < 30 * len(times)
+
+
+@pytest.mark.parametrize("system_id", [1, 6])
+def test_torque_within_answers_as_the_full_range_on_grown_polytopes(libraries, system_id, rng):
+    """The early-stopping test used by the band regions' row pruning decides as the full oracle does,
+    on the library's polytopes and on the same polytopes with a row dropped (often over the limit)."""
+    from paamp_bench.certify import fast_torque_range, torque_within
+
+    lib = libraries[system_id]
+    s = lib.system
+    over = 0
+    for i in rng.choice(lib.m, 4, replace=False):
+        A, b = lib.polytope(int(i))
+        for drop in rng.choice(len(b), 3, replace=False):
+            keep = np.arange(len(b)) != drop
+            worst = fast_torque_range(s, A[keep], b[keep])[0].worst
+            over += worst > s.u_max
+            for limit in (worst - 1e-7, worst, worst + 1e-7, s.u_max):
+                assert torque_within(s, A[keep], b[keep], limit) == (worst <= limit)
+    assert over > 0  # some dropped rows do break the limit, so both answers are exercised
