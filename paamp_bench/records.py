@@ -412,7 +412,12 @@ class Results:
         keep = [code_now[tuple(f)] == c and lib_now[(int(s), str(r))] == sha
                 for f, c, s, r, sha in zip(df["code_files"], df["code_hash"], df["system"], df["library_role"],
                                            df["library_sha256"])]
-        return Results(df[np.array(keep, dtype=bool)].reset_index(drop=True))
+        df = df[np.array(keep, dtype=bool)]
+        # the solver's version is part of a record's identity (the runner re-measures a cell when it
+        # changes) but not checked here, so that a report reads records of solvers it has not installed:
+        # of the records left for one (cell, repeat), only the newest counts, never two as two repeats
+        newest = df.sort_values("timestamp", kind="stable").drop_duplicates(["key", "repeat"], keep="last")
+        return Results(df.loc[sorted(newest.index)].reset_index(drop=True))
 
     def export(self, path: str | Path | None, fmt: str) -> str | None:
         """Write CSV, JSON (records) or Parquet; object columns as JSON text. Returns the text if path is None."""

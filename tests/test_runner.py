@@ -118,6 +118,26 @@ def test_editing_one_formulation_reruns_its_cells_only(tiny_run, tmp_path, monke
     assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 6
 
 
+def test_a_cell_remeasured_under_another_solver_version_counts_once(tiny_run, tmp_path):
+    """The runner re-measures a cell when its solver's version changes; the report's view then holds
+    the newer record only, not both as two repeats."""
+    work = tmp_path / "records"
+    shutil.copytree(tiny_run, work)
+    before = Results.load(work).current().frame
+    first = sorted(work.glob("*.json"))[0]
+    data = json.loads(first.read_text())
+    data["provenance"]["solver_version"] = "9.9.9"  # the same cell and repeat under another version
+    data["provenance"]["timestamp"] = "2999-01-01T00:00:00+00:00"
+    data["result"]["t_solve_ms"] = 123456.0
+    (work / "remeasured.json").write_text(json.dumps(data))
+    after = Results.load(work).current().frame
+    assert len(after) == len(before)
+    rec = Record.from_json(data)
+    again = after[(after.key == rec.key.digest[:16]) & (after.repeat == rec.repeat)]
+    assert len(again) == 1 and again.solver_version.iloc[0] == "9.9.9" and again.t_solve_ms.iloc[0] == 123456.0
+    assert not after.duplicated(["key", "repeat"]).any()
+
+
 def test_regress_detects_doctored_baselines(tiny_run, tmp_path):
     base = Results.load(tiny_run).frame
     assert compare(base, base, 3.0).empty
