@@ -4,7 +4,7 @@ For a horizon of l segments a node fixes the polytopes of a *prefix*
 pi_1..pi_k (segments are fixed in time order); its children fix segment k+1
 to each allowed polytope. The horizon is swept l = 1, 2, ... as in the MILPs;
 the first l with a feasible leaf is the minimal horizon, proved by the
-exhausted trees of the shorter ones.
+exhausted trees (or the `forward` rule's empty segments) of the shorter ones.
 
 Relaxation (rule `relax`): the convex-hull (perspective) MILP of the shared
 builder, loaded once per horizon into highspy as an LP (binaries relaxed to
@@ -39,9 +39,33 @@ Structure the general solvers cannot see, each switchable:
   R = 3 prunes little more for 3x the support LPs). On systems 3, 4, 7, 8,
   whose trees are small, the support LPs of B_2 cost more than they save:
   0.5-2.4 s against 0.06-1.8 s (the grid's bnb ablation rows measure both).
-All four are sound: each removes only prefixes that no feasible plan of
+- `forward` (meet in the middle before each horizon's tree): F_k(j), an outer polygon of the end
+  states of k-segment prefixes from x0 ending in S_j, by support functions in `forward_directions`
+  (32) unit directions, F_k(j) from the union of its predecessors' F_{k-1} (`BackwardHull.forward`;
+  kept for the solve: F does not depend on l). For horizon l, segment k is met where k - 1 <= depth
+  and l - k <= backward: polytope j survives iff {omega in S_j : H(0) omega in the predecessors'
+  F_{k-1} union, H(T) omega in the successors' B_{l-k} union} is feasible (one LP); elsewhere a
+  polytope survives iff its own F_k or B_{l-k+1} is not empty. The tree uses only surviving polytopes
+  at each segment, and a segment with none proves the horizon infeasible without a tree. Buying
+  polygons only when a tree is large (each step restarts the horizon's tree, its prefixes already
+  proved dead skipped): a solve starts with no meet, and its first tree to solve more LPs than the
+  library has polytopes starts it; the depth is then at least max(1, l - backward - 1) (one segment
+  where both meet) and is deepened by one segment, up to `forward` (6), when a tree has solved a
+  quarter as many LPs as the next layer of forward polygons costs at most (its candidate polytopes
+  times the directions). Measured on the default libraries (swing-up, this machine, another
+  benchmark process beside it): system 1 29.8 s -> 1.7 s (71 599 nodes in horizon 5 -> 1457 and a
+  proof by the meet), system 2 1.2 s -> 0.8 s, systems 3-8 0.3-1.0 s; over system 1's query set
+  the shifted geometric mean fell from 384 to 333 ms and two queries no longer time out at 10 s.
+  F's union of predecessors is an outer polygon of the exact union, so by induction each F_k(j)
+  contains the exact set, as B_r(j) does.
+All five are sound: each removes only prefixes that no feasible plan of
 length l extends (tests/test_formulations.py: a case that an unsound rule would cut,
-and the `backward` rule's polygons against exact projections).
+the `backward` and `forward` rules' polygons against exact projections, the proved plan inside
+every meet mask).
+
+Children are visited in decreasing volume of the mode graph's edge X_f(S_pi_k) & X_0(S_j) (the
+graph's Monte-Carlo estimate), a heuristic that only orders the search: on system 1's default
+library (forward polygons 3 deep) the feasible horizon's tree fell from 4011 to 827 nodes against index order.
 
 Leaves (k = l) are decided by the exact sequence LP, which also returns the omegas. Every LP of a
 node (prefix, backward, leaf) is solved on one Highs object edited in place as the search moves
@@ -49,9 +73,9 @@ node (prefix, backward, leaf) is solved on one Highs object edited in place as t
 from the last basis): on system 1's default library bnb visits 2.3-2.8x the nodes per second of
 loading each LP afresh (20 s runs, old and new code alternating beside another benchmark process).
 The backward sets' support LPs stop at the first solve that proves the set empty.
-Options: graph, distance, prefix (True), backward (2), directions (64), relax (False: measured on systems 3, 4,
-7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about 100-400 ms
-against about 0.5 ms for a prefix LP, so it is 40-140x slower overall),
+Options: graph, distance, prefix (True), backward (2), directions (64), forward (6), forward_directions (32),
+relax (False: measured on systems 3, 4, 7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about
+100-400 ms against about 0.5 ms for a prefix LP, so it is 40-140x slower overall),
 max_horizon (12), min_horizon (1; min = max searches one fixed horizon). Prefix LP results are kept across the horizons of one solve
 (a prefix's forward reachability does not depend on l).
 """
@@ -78,6 +102,10 @@ class _Timeout(Exception):
     pass
 
 
+class _Budget(Exception):
+    """A horizon's tree passed its node budget before the forward polygons reached their deepest."""
+
+
 @dataclass
 class SearchGraph:
     """What the graph rules read: successor matrix adj[i, j], start and goal masks, and dist[j], the fewest
@@ -87,6 +115,7 @@ class SearchGraph:
     starts: np.ndarray
     goals: np.ndarray
     dist: np.ndarray
+    overlap: np.ndarray  # the mode graph's edge volumes (0 off the edges), the children's visiting order
 
     @classmethod
     def of(cls, problem: Problem, use_graph: bool) -> "SearchGraph":
@@ -112,7 +141,10 @@ class SearchGraph:
             new = adj[:, frontier].any(axis=1) & (dist > step)
             dist[new] = step
             frontier = new
-        return cls(adj, starts, goals, dist)
+        overlap = np.zeros((m, m))
+        if use_graph and len(g.edges):
+            overlap[g.edges[:, 0], g.edges[:, 1]] = g.volumes
+        return cls(adj, starts, goals, dist, overlap)
 
 
 class HullRelaxation:
@@ -249,9 +281,9 @@ class PrefixModel:
 
 
 class BackwardHull:
-    """The `backward` rule (module docstring): outer polygons of the backward reachable sets, by support
-    functions in `directions` (that many unit vectors of the (q, qd) plane), computed lazily and kept for
-    the solve.
+    """The `backward` and `forward` rules (module docstring): outer polygons of the backward (and forward)
+    reachable sets, by support functions in `directions` (`forward_directions`) unit vectors of the (q, qd)
+    plane, computed lazily and kept for the solve.
 
     B_1(j) = H_0 {omega in S_j : H_T omega = xf} for a goal polytope j; B_r(j) = H_0 {omega in S_j :
     H_T omega in P_{r-1}(j)}, where P_{r-1}(j) = {x : d . x <= max_i h_{r-1,i}(d)} over the successors i
@@ -260,16 +292,23 @@ class BackwardHull:
     (the support function of a union's hull is the max of the supports), so every B_r(j) here contains
     the exact one, and a prefix whose end state misses P_r(children) has no completion: pruning is sound."""
 
-    def __init__(self, builder: FormulationBuilder, sg: "SearchGraph", xf, stats: dict, directions: int = 64):
-        self.builder, self.sg, self.stats = builder, sg, stats
+    def __init__(self, builder: FormulationBuilder, sg: "SearchGraph", xf, stats: dict, directions: int = 64,
+                 x0=None, deadline: float = np.inf, forward_directions: int = 32):
+        self.builder, self.sg, self.stats, self.deadline = builder, sg, stats, deadline
         angles = np.linspace(0, 2 * np.pi, directions, endpoint=False)
         self.directions = np.column_stack([np.cos(angles), np.sin(angles)])
         self.xf = np.asarray(xf, float)
+        self.x0 = None if x0 is None else np.asarray(x0, float)
         seg = builder.library.system.segment
         self.C0, self.CT = self.directions @ seg.H0, self.directions @ seg.HT
+        angles = np.linspace(0, 2 * np.pi, forward_directions, endpoint=False)
+        self.forward_directions = np.column_stack([np.cos(angles), np.sin(angles)])
+        self.F0, self.FT = self.forward_directions @ seg.H0, self.forward_directions @ seg.HT
         self.memo: dict[tuple[int, int], np.ndarray] = {}
         self.prefixes: PrefixModel | None = None
         self.unions: dict[tuple[int, bytes], np.ndarray | None] = {}
+        self.forward_memo: dict[tuple[int, int], np.ndarray] = {}
+        self.forward_unions: dict[tuple[int, bytes], np.ndarray | None] = {}
         self.h = new_highs()
         self.h.setOptionValue("presolve", "off")
         self._cols = np.arange(builder.n, dtype=np.int32)
@@ -278,40 +317,67 @@ class BackwardHull:
         """h_{r,j} in `directions` (all -inf if B_r(j) is empty)."""
         key = (r, j)
         if key not in self.memo:
-            sg, seg = self.sg, self.builder.library.system.segment
-            A, b = self.builder.library.polytope(j)
-            empty = np.full(len(self.directions), -np.inf)
-            if r == 1:
-                extra = (np.vstack([seg.HT, -seg.HT]), np.concatenate([self.xf + 1e-9, -self.xf + 1e-9])) \
-                    if sg.goals[j] else None
-            else:
-                nxt = np.flatnonzero(sg.adj[j] & (sg.dist <= r - 2))
-                c = self.union(r - 1, nxt)
-                extra = None if c is None else (self.CT, c + 1e-9)
-            if extra is None:
-                self.memo[key] = empty
-            else:
-                self.memo[key] = self._supports(np.vstack([A, extra[0]]), np.concatenate([b, extra[1]]))
+            self.memo[key] = self._hull(j, self._end_rows(r - 1, j), self.C0, "backward_lps")
         return self.memo[key]
 
-    def _supports(self, A: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """max over {A omega <= b} of d . H(0) omega for every direction d, on one reused Highs object whose
-        costs change per direction (the previous optimum stays a primal feasible start). All -inf as soon
-        as a solve proves the set empty (the set does not depend on the direction: measured on system 8's
-        default library this skips 19 of every 20 support LPs); +inf, which prunes nothing, for a direction
-        whose solve ends otherwise."""
+    def forward(self, k: int, j: int) -> np.ndarray:
+        """f_{k,j} in `directions` (all -inf if empty): support values of F_k(j), an outer polygon of the end
+        states of k-segment prefixes from x0 whose last segment is in S_j. F_1(j) = H_T {omega in S_j :
+        H_0 omega = x0} for a start polytope j; F_k(j) = H_T {omega in S_j : H_0 omega in Q_{k-1}(j)}, where
+        Q_{k-1}(j) = {x : d . x <= max_i f_{k-1,i}(d)} over the predecessors i of j. As for the backward
+        polygons, each F_k(j) contains the exact set (by induction on k)."""
+        key = (k, j)
+        if key not in self.forward_memo:
+            self.forward_memo[key] = self._hull(j, self._start_rows(k, j), self.FT, "forward_lps")
+        return self.forward_memo[key]
+
+    def _hull(self, j: int, extra: tuple | None, C: np.ndarray, counter: str) -> np.ndarray:
+        """Support values in C of S_j cut by the extra rows (all -inf without rows: nothing can enter)."""
+        if extra is None:
+            return np.full(len(C), -np.inf)
+        A, b = self.builder.library.polytope(j)
+        return self._supports(np.vstack([A, extra[0]]), np.concatenate([b, extra[1]]), C, counter)
+
+    def _start_rows(self, k: int, j: int) -> tuple | None:
+        """Rows (G, g), G omega <= g, on the start state H(0) omega of segment k in S_j: H(0) omega = x0 for
+        k = 1 (a start polytope; else None), inside Q_{k-1}(j) for k > 1 (None if no predecessor reaches)."""
+        seg = self.builder.library.system.segment
+        if k == 1:
+            return (np.vstack([seg.H0, -seg.H0]), np.concatenate([self.x0 + 1e-9, -self.x0 + 1e-9])) \
+                if self.sg.starts[j] else None
+        c = self.forward_union(k - 1, np.flatnonzero(self.sg.adj[:, j]))
+        return None if c is None else (self.F0, c + 1e-9)
+
+    def _end_rows(self, r: int, j: int) -> tuple | None:
+        """Rows on the end state H(T) omega of a segment in S_j followed by r more: H(T) omega = xf for r = 0
+        (a goal polytope; else None), inside P_r of the successors that can still reach a goal for r > 0."""
+        seg, sg = self.builder.library.system.segment, self.sg
+        if r == 0:
+            return (np.vstack([seg.HT, -seg.HT]), np.concatenate([self.xf + 1e-9, -self.xf + 1e-9])) \
+                if sg.goals[j] else None
+        c = self.union(r, np.flatnonzero(sg.adj[j] & (sg.dist <= r - 1)))
+        return None if c is None else (self.CT, c + 1e-9)
+
+    def _supports(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, counter: str) -> np.ndarray:
+        """max over {A omega <= b} of c . omega for every row c of C (d . H(0) or d . H(T)), on one reused
+        Highs object whose costs change per direction (the previous optimum stays a primal feasible start).
+        All -inf as soon as a solve proves the set empty (the set does not depend on the direction: measured
+        on system 8's default library this skips 19 of every 20 support LPs); +inf, which prunes nothing,
+        for a direction whose solve ends otherwise."""
+        if time.perf_counter() >= self.deadline:
+            raise _Timeout
         n = A.shape[1]
         pass_arrays(self.h, np.zeros(n), sp.csr_matrix(A), np.full(len(b), -INF), b, np.full(n, -INF),
                     np.full(n, INF))
         self.h.changeObjectiveSense(highspy.ObjSense.kMaximize)
-        values = np.full(len(self.C0), np.inf)
-        for d, c in enumerate(self.C0):
+        values = np.full(len(C), np.inf)
+        for d, c in enumerate(C):
             self.h.changeColsCost(n, self._cols, c)
             self.h.run()
-            self.stats["backward_lps"] += 1
+            self.stats[counter] += 1
             status = self.h.getModelStatus()
             if status == highspy.HighsModelStatus.kInfeasible:
-                return np.full(len(self.C0), -np.inf)
+                return np.full(len(C), -np.inf)
             if status == highspy.HighsModelStatus.kOptimal:
                 values[d] = self.h.getInfo().objective_function_value
         return values
@@ -319,14 +385,67 @@ class BackwardHull:
     def union(self, r: int, polytopes: np.ndarray) -> np.ndarray | None:
         """max_i h_{r,i} over the polytopes (the outer polygon of their union), None if all are empty; kept
         per (r, polytope set), which depends on the node's last polytope and r only."""
+        return self._union(self.unions, self.support, r, polytopes)
+
+    def forward_union(self, k: int, polytopes: np.ndarray) -> np.ndarray | None:
+        """max_i f_{k,i} over the polytopes, None if all are empty (kept per (k, polytope set))."""
+        return self._union(self.forward_unions, self.forward, k, polytopes)
+
+    @staticmethod
+    def _union(memo: dict, hull, r: int, polytopes: np.ndarray) -> np.ndarray | None:
         key = (r, np.asarray(polytopes, dtype=np.int64).tobytes())
-        if key not in self.unions:
-            if not len(polytopes):
-                self.unions[key] = None
-            else:
-                c = np.max([self.support(r, int(i)) for i in polytopes], axis=0)
-                self.unions[key] = None if np.all(c == -np.inf) else c
-        return self.unions[key]
+        if key not in memo:
+            c = np.max([hull(r, int(i)) for i in polytopes], axis=0) if len(polytopes) else None
+            memo[key] = None if c is None or np.all(c == -np.inf) else c
+        return memo[key]
+
+    def meet(self, l: int, k: int, forward: int, backward: int, candidates: np.ndarray) -> np.ndarray | None:
+        """Mask of the polytopes segment k (1-based) of an l-segment plan may use, from the polygons known
+        for it: the forward ones when k - 1 <= forward, the backward ones when l - k <= backward (None if
+        neither). With both, the j whose LP {omega in S_j : start rows of segment k, end rows with l - k
+        segments after it} is feasible (one LP each); with one, the j whose polygon F_k(j) or B_{l-k+1}(j) is
+        not empty (no LP where it is already known). Only the candidate polytopes are tested (the others are
+        out of the mask). Every plan of l segments uses a polytope of the mask at segment k (its omega_k
+        satisfies the rows, since the polygons are outer), so an empty mask proves that no plan of l
+        segments exists."""
+        has_start, has_end = k - 1 <= forward, l - k <= backward
+        if not (has_start or has_end):
+            return None
+        mask = np.zeros(self.builder.library.m, dtype=bool)
+        if not has_end and k <= forward:
+            for j in np.flatnonzero(candidates):
+                mask[j] = np.any(self.forward(k, int(j)) > -np.inf)
+            return mask
+        if not has_start and l - k + 1 <= backward:
+            for j in np.flatnonzero(candidates):
+                mask[j] = np.any(self.support(l - k + 1, int(j)) > -np.inf)
+            return mask
+        for j in map(int, np.flatnonzero(candidates)):
+            rows = [self._start_rows(k, j) if has_start else (), self._end_rows(l - k, j) if has_end else ()]
+            if any(r is None for r in rows):
+                continue
+            rows = [r for r in rows if len(r)]
+            A, b = self.builder.library.polytope(j)
+            mask[j] = self._feasible(np.vstack([A] + [r[0] for r in rows]), np.concatenate([b] + [r[1] for r in rows]))
+        return mask
+
+    def deepen_cost(self, depth: int) -> int:
+        """Support LPs that F_{depth+1} may take: one per forward direction for each polytope with a
+        predecessor in a non-empty F_depth (fewer where a set is empty: its first LP says so)."""
+        m = self.builder.library.m
+        reached = np.array([np.any(self.forward(depth, i) > -np.inf) for i in range(m)])
+        return int(self.sg.adj[reached].any(axis=0).sum()) * len(self.FT)
+
+    def _feasible(self, A: np.ndarray, b: np.ndarray) -> bool:
+        """Whether {A omega <= b} is not proved empty (one LP, counted as a meet LP)."""
+        if time.perf_counter() >= self.deadline:
+            raise _Timeout
+        n = A.shape[1]
+        pass_arrays(self.h, np.zeros(n), sp.csr_matrix(A), np.full(len(b), -INF), b, np.full(n, -INF),
+                    np.full(n, INF))
+        self.h.run()
+        self.stats["meet_lps"] += 1
+        return self.h.getModelStatus() != highspy.HighsModelStatus.kInfeasible
 
     def may_complete(self, prefix: list[int], children: np.ndarray, r: int, x0,
                      prefixes: PrefixModel | None = None) -> bool:
@@ -356,7 +475,14 @@ class BranchAndBound(Formulation):
         Option("backward", "int", 2, "prune a prefix r <= backward segments short whose end state misses the "
                                         "outer polygon of the states that reach xf in r segments (0: off; needs "
                                         "graph)", minimum=0),
+        Option("forward", "int", 6, "meet in the middle before each horizon's tree: outer polygons of the states "
+                                    "reached from x0 in up to this many segments, met per polytope with the "
+                                    "backward ones; a polytope that fails at a segment is removed there, a "
+                                    "horizon with none left is proved infeasible without a tree. The polygons "
+                                    "start one segment deep and are deepened by one when a tree has solved "
+                                    "as many LPs as the deeper layer would cost (0: off; needs graph)", minimum=0),
         Option("directions", "int", 64, "backward: support directions of each outer polygon", minimum=3),
+        Option("forward_directions", "int", 32, "forward: support directions of each outer polygon", minimum=3),
         Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
         Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1),
         MIN_HORIZON,
@@ -371,6 +497,9 @@ class BranchAndBound(Formulation):
         if opts["backward"] > 0 and not opts["graph"]:
             raise InputError("bnb option backward > 0 needs graph=true (backward sets follow the mode graph's "
                              "edges to its goal polytopes): set backward=0 too")
+        if opts["forward"] > 0 and not opts["graph"]:
+            raise InputError("bnb option forward > 0 needs graph=true (forward sets follow the mode graph's "
+                             "edges from its start polytopes): set forward=0 too")
 
     def solve(self, problem: Problem):
         opts = self.resolve_options(problem.options)
@@ -385,10 +514,14 @@ class BranchAndBound(Formulation):
         prefixes = PrefixModel(builder, problem.x0)  # the prefix, backward and leaf LPs, edited in place
         stats = {"nodes": 0, "relaxation_lps": 0, "prefix_lps": 0, "leaf_lps": 0, "pruned_distance": 0,
                  "pruned_prefix": 0, "pruned_relaxation": 0, "backward_lps": 0, "backward_node_lps": 0,
-                 "pruned_backward": 0}
+                 "pruned_backward": 0, "forward_lps": 0, "meet_lps": 0, "meet_removed": 0, "horizons_by_meet": 0,
+                 "deepened": 0, "pruned_dead": 0}
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
-        backward = BackwardHull(builder, sg, problem.xf, stats, opts["directions"]) if opts["backward"] > 0 else None
+        hulls = BackwardHull(builder, sg, problem.xf, stats, opts["directions"], problem.x0, deadline,
+                             opts["forward_directions"]) if opts["backward"] > 0 or opts["forward"] > 0 else None
+        depth = 0  # forward polygons in use (0: none met yet), deepened on demand and shared by the horizons
+        backward = hulls if opts["backward"] > 0 else None
         # a prefix's forward reachability from x0 depends on neither l nor xf: shared by the horizons of
         # this solve, and by later queries from the same x0 when a planner keeps the memory
         prefix_ok = problem.recall(self.name).setdefault("prefix_ok", {}).setdefault(
@@ -399,13 +532,35 @@ class BranchAndBound(Formulation):
         for l in range(first, opts["max_horizon"] + 1):
             hc = Stopwatch()
             nodes_before = stats["nodes"]
+            dead: set[tuple[int, ...]] = set()  # this horizon's prefixes proved without completion
             relax = None
             if opts["relax"]:
                 bc = Stopwatch()
                 relax = HullRelaxation(builder, l, problem.x0, problem.xf)
                 t_build += bc.ms
             try:
-                solution = self._search(l, sg, opts, relax, problem, deadline, stats, prefix_ok, backward, prefixes)
+                while True:
+                    if depth == 0:  # no meet yet: a small tree may finish before the polygons would pay
+                        alive, budget = {}, (lib.m if opts["forward"] > 0 else None)
+                    else:  # deep enough for one segment where forward and backward polygons meet
+                        depth = max(depth, min(opts["forward"], l - opts["backward"] - 1))
+                        alive = self._meet(l, depth, hulls, opts, stats)
+                        if alive is None:
+                            break
+                        # buy the next forward layer once the tree has spent a quarter of its price in LPs
+                        budget = hulls.deepen_cost(depth) // 4 if depth < min(opts["forward"], l - 1) else None
+                    try:
+                        solution = self._search(l, sg, opts, relax, problem, deadline, stats, prefix_ok, backward,
+                                                prefixes, alive, budget, dead)
+                        break
+                    except _Budget:  # a large tree: deepen the forward polygons, then search again
+                        depth += 1
+                        stats["deepened"] += 1
+                if alive is None:
+                    per_horizon.append({"l": l, "status": "infeasible", "t_solve_ms": hc.ms,
+                                        "nodes": stats["nodes"] - nodes_before, "proof": "meet",
+                                        "forward_depth": depth})
+                    continue
             except _Timeout:
                 per_horizon.append({"l": l, "status": "timeout", "t_solve_ms": hc.ms,
                                     "nodes": stats["nodes"] - nodes_before})
@@ -414,7 +569,7 @@ class BranchAndBound(Formulation):
                           (f"; infeasible proved for {horizons_words(first, l - 1)}" if l > first else "")
                 break
             per_horizon.append({"l": l, "status": "feasible" if solution else "infeasible", "t_solve_ms": hc.ms,
-                                "nodes": stats["nodes"] - nodes_before})
+                                "nodes": stats["nodes"] - nodes_before, "proof": "tree", "forward_depth": depth})
             if solution is not None:
                 status = "solved"
                 break
@@ -423,7 +578,7 @@ class BranchAndBound(Formulation):
                        "on this library")
         t_solve = clock.ms
         lps = stats["relaxation_lps"] + stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_lps"] \
-            + stats["backward_node_lps"]
+            + stats["backward_node_lps"] + stats["forward_lps"] + stats["meet_lps"]
         res = self.base_result(problem, status, settings, t_solve_ms=t_solve, t_build_ms=t_build,
                                nodes=stats["nodes"], lps=lps, message=message, per_horizon=per_horizon)
         res.settings["search_stats"] = stats
@@ -436,7 +591,31 @@ class BranchAndBound(Formulation):
         return res
 
     @staticmethod
-    def _next(l: int, prefix: list[int], sg: "SearchGraph", opts: dict) -> np.ndarray:
+    def _meet(l: int, depth: int, hulls: BackwardHull, opts: dict, stats: dict) -> dict[int, np.ndarray] | None:
+        """The `forward` rule for horizon l with forward polygons `depth` segments deep: {segment index
+        (0-based): mask of the polytopes it may use} for every segment k that some polygon bounds
+        (`BackwardHull.meet`), first the segments where forward and backward polygons meet (most likely to be
+        empty), then the others; None as soon as one mask is empty (no plan of l segments exists)."""
+        both = range(max(1, l - opts["backward"]), min(depth + 1, l) + 1)
+        sg = hulls.sg
+        alive = {}
+        for k in [*reversed(both), *(k for k in range(1, l + 1) if k not in both)]:
+            # a polytope at segment k follows one that may be at segment k - 1 (no LP)
+            candidates = sg.starts if k == 1 else \
+                sg.adj[alive[k - 2]].any(axis=0) if k - 2 in alive else np.ones(len(sg.starts), dtype=bool)
+            mask = hulls.meet(l, k, depth, opts["backward"], candidates & (sg.dist <= l - k))
+            if mask is None:
+                continue
+            stats["meet_removed"] += int(len(mask) - mask.sum())
+            if not mask.any():
+                stats["horizons_by_meet"] += 1
+                return None
+            alive[k - 1] = mask
+        return alive
+
+    @staticmethod
+    def _next(l: int, prefix: list[int], sg: "SearchGraph", opts: dict,
+              alive: dict[int, np.ndarray] | None = None) -> np.ndarray:
         """Mask of the polytopes segment k + 1 may use after the prefix (row k of `_allowed`)."""
         k = len(prefix)
         if k == 0:
@@ -447,10 +626,13 @@ class BranchAndBound(Formulation):
             mask &= sg.dist <= (l - 1 - k)
         if k == l - 1:
             mask &= sg.goals
+        if alive and k in alive:
+            mask &= alive[k]
         return mask
 
     @staticmethod
-    def _allowed(l: int, prefix: list[int], sg: "SearchGraph", opts: dict) -> np.ndarray:
+    def _allowed(l: int, prefix: list[int], sg: "SearchGraph", opts: dict,
+                 alive: dict[int, np.ndarray] | None = None) -> np.ndarray:
         """(l, m) mask of the polytopes each segment may still use, given the prefix."""
         adj, starts, goals, dist = sg.adj, sg.starts, sg.goals, sg.dist
         m = len(starts)
@@ -468,26 +650,42 @@ class BranchAndBound(Formulation):
                 mask &= dist <= (l - 1 - s)
             if s == l - 1:
                 mask &= goals
+            if alive and s in alive:
+                mask &= alive[s]
             allowed[s] = mask
             frontier = adj[mask].any(axis=0) if opts["graph"] else np.ones(m, dtype=bool)
         return allowed
 
     def _search(self, l: int, sg: "SearchGraph", opts: dict, relax, problem: Problem, deadline: float,
-                stats: dict, prefix_ok: dict, backward: "BackwardHull | None", prefixes: PrefixModel):
-        """Depth-first over prefixes of length <= l; the first feasible leaf's (sequence, omegas), or None."""
+                stats: dict, prefix_ok: dict, backward: "BackwardHull | None", prefixes: PrefixModel,
+                alive: dict[int, np.ndarray] | None = None, budget: int | None = None,
+                dead: set | None = None):
+        """Depth-first over prefixes of length <= l, segment k restricted to alive[k] where the `forward` rule
+        gave one; the first feasible leaf's (sequence, omegas), or None. _Budget once the search has solved
+        `budget` LPs. `dead` keeps the prefixes of this horizon proved to have no completion (a restart with
+        smaller alive masks only shrinks their children, so they stay dead)."""
         x0, xf, dist = problem.x0, problem.xf, sg.dist
         stack: list[list[int]] = [[]]
+        dead = set() if dead is None else dead
+        lps_before = stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_node_lps"]
         while stack:
             if time.perf_counter() >= deadline:
                 raise _Timeout
+            if budget is not None and stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_node_lps"] \
+                    - lps_before >= budget:
+                raise _Budget
             prefix = stack.pop()
             stats["nodes"] += 1
+            if tuple(prefix) in dead:
+                stats["pruned_dead"] += 1
+                continue
             k = len(prefix)
             if k == l:
                 stats["leaf_lps"] += 1
                 W = prefixes.plan(prefix, xf)
                 if W is not None:
                     return prefix, W
+                dead.add(tuple(prefix))
                 continue
             if k > 0 and opts["distance"] and k - 1 + dist[prefix[-1]] > l - 1:
                 stats["pruned_distance"] += 1
@@ -502,12 +700,13 @@ class BranchAndBound(Formulation):
                     stats["pruned_prefix"] += 1
                     continue
             # the hull relaxation needs every segment's allowed set; the other rules only the next one's
-            allowed = self._allowed(l, prefix, sg, opts) if relax is not None else None
-            children = np.flatnonzero(allowed[k] if allowed is not None else self._next(l, prefix, sg, opts))
+            allowed = self._allowed(l, prefix, sg, opts, alive) if relax is not None else None
+            children = np.flatnonzero(allowed[k] if allowed is not None else self._next(l, prefix, sg, opts, alive))
             if len(children) == 0:
                 continue
             if near_end and k > 0 and not backward.may_complete(prefix, children, l - k, x0, prefixes):
                 stats["pruned_backward"] += 1
+                dead.add(tuple(prefix))
                 continue
             if relax is not None:
                 stats["relaxation_lps"] += 1
@@ -517,6 +716,8 @@ class BranchAndBound(Formulation):
                     continue
                 # depth-first: push the most promising child last so it is popped first
                 children = children[np.argsort(z[k, children], kind="stable")]
+            elif k > 0:  # the largest overlap X_f(S_pi_k) & X_0(S_j) popped first
+                children = children[np.argsort(sg.overlap[prefix[-1], children], kind="stable")]
             else:
                 children = children[::-1]
             for j in children:

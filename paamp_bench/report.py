@@ -652,7 +652,9 @@ SECTIONS = (
      "shows the medians."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
-     "backward 2 with 64 directions; relax off). `backward=1,directions=16` was the default before this round."),
+     "backward 2 with 64 directions; forward polygons up to 6 segments deep with 32 directions, the meet in the "
+     "middle; relax off). `forward=0` is the previous round's default, `backward=1,directions=16` the one before "
+     "it. With `forward` on, `backward` changes where forward and backward polygons meet as well as the node test."),
     ("decompositions", "The libraries on the same queries",
      "`default` (method `ellipsoid-band`): IRIS's alternation of cut and maximum-volume inscribed ellipsoid "
      "with the cut made of band rows, at most four per sample, q-interval rows the exact oracle shows are not "

@@ -64,8 +64,9 @@ def test_bnb_rules_are_each_sound():
     for graph in (True, False):
         for prefix in (True, False):
             for relax in (True, False):
-                for backward in ((0, 1, 3) if graph else (0,)):
-                    opts = {"graph": graph, "prefix": prefix, "relax": relax, "distance": graph, "backward": backward}
+                for backward, forward in (((0, 0), (1, 0), (3, 0), (0, 6), (2, 1), (2, 6)) if graph else ((0, 0),)):
+                    opts = {"graph": graph, "prefix": prefix, "relax": relax, "distance": graph, "backward": backward,
+                            "forward": forward}
                     r = get_method("bnb").run(problem(handbuilt.loop_needed, options=opts))
                     assert r.status == "solved" and r.l == 4, opts
 
@@ -115,6 +116,58 @@ def test_bnb_backward_sets_are_outer_and_prune_only_dead_prefixes(libraries, sid
             pruned += 1
             assert not any(lp.solve(prefix + [int(j)], x0, xf)[0] for j in children)
     assert pruned == 5
+
+
+@pytest.mark.parametrize("sid", [2, 8])
+def test_bnb_forward_polygons_are_outer_and_the_meet_keeps_every_plan(libraries, sid):
+    """The `forward` rule's polygons contain the exact forward reachable sets (F_1(j) by exact projection:
+    every vertex within each support value, which some vertex attains); each segment of bnb's proved plan
+    ends inside the forward polygon of its layer and polytope, and every meet mask of the minimal horizon
+    holds the plan's polytope at its segment, while the horizon below is proved empty by the meet or the
+    tree (its per-horizon record says which); bnb proves the same minimal l with the rule off."""
+    from formulations.bnb import BackwardHull, SearchGraph
+    from paamp_bench.builder import FormulationBuilder
+    from paamp_bench.graph import project_polygon
+
+    lib = libraries[sid]
+    x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
+    sg = SearchGraph.of(Problem(lib, x0, xf), True)
+    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0}
+    bh = BackwardHull(FormulationBuilder(lib), sg, xf, stats, x0=x0)
+    seg = lib.system.segment
+    for j in np.flatnonzero(sg.starts)[:6]:
+        A, b = lib.polytope(int(j))
+        f = bh.forward(1, int(j))
+        try:
+            V = project_polygon(np.vstack([A, seg.H0, -seg.H0]), np.concatenate([b, x0 + 1e-9, -x0 + 1e-9]), seg.HT)
+        except ValueError:  # x0 is on the polytope's X_0 only within the graph's tolerance: an empty set
+            assert np.all(f == -np.inf)
+            continue
+        assert np.all(V @ bh.forward_directions.T <= f + 1e-6)
+        np.testing.assert_allclose((V @ bh.forward_directions.T).max(axis=0), f, atol=1e-6)
+    r = get_method("bnb").run(Problem(lib, x0, xf, time_limit=120))
+    assert r.status == "solved"
+    W, seq, l = np.asarray(r.omegas), r.sequence, r.l
+    for k in range(1, l + 1):
+        x_end = seg.HT @ W[k - 1]
+        assert np.all(bh.forward_directions @ x_end <= bh.forward(k, seq[k - 1]) + 1e-6), k
+        mask = bh.meet(l, k, l, 2, np.ones(lib.m, dtype=bool))
+        assert mask is not None and mask[seq[k - 1]], k
+    below = [h for h in r.per_horizon if h["l"] == l - 1]
+    assert below and below[0]["status"] == "infeasible" and below[0]["proof"] in ("meet", "tree")
+    assert get_method("bnb").run(Problem(lib, x0, xf, time_limit=120, options={"forward": 0})).l == l
+
+
+def test_bnb_meet_proves_the_horizon_the_tree_finds_hard(libraries):
+    """On system 1's default library the horizon one below the minimum (l = 5) took the tree alone 71 599
+    nodes (about 20 s); with the `forward` rule the meet proves it after a small tree, and the minimal
+    horizon's plan is still found."""
+    r = get_method("bnb").run(Problem(libraries[1], [0, 0], [np.pi, 0], time_limit=60,
+                                      options={"min_horizon": 5, "max_horizon": 6}))
+    assert r.status == "solved" and r.l == 6
+    five = r.per_horizon[0]
+    assert five["l"] == 5 and five["status"] == "infeasible" and five["proof"] == "meet" and five["nodes"] < 5000
+    assert r.settings["search_stats"]["horizons_by_meet"] == 1
 
 
 def _fresh_polygon_lp(builder, prefix, x0, C, c) -> bool:
@@ -377,6 +430,8 @@ def test_milp_time_limit_is_honest(libraries):
 
 
 @pytest.mark.parametrize("name,opts,needle", [("bnb", {"nope": 1}, "unknown bnb option"),
+                                              ("bnb", {"graph": False, "distance": False, "backward": 0},
+                                               "forward > 0 needs graph"),
                                               ("bigm-highs", {"max_horizon": 0}, "max_horizon"),
                                               ("bigm-highs", {"max_horizon": 2.5}, "max_horizon"),
                                               ("bigm-highs", {"objective": "speed"}, "objective"),
