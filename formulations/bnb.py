@@ -103,7 +103,7 @@ class _Timeout(Exception):
 
 
 class _Budget(Exception):
-    """A horizon's tree passed its node budget before the forward polygons reached their deepest."""
+    """A horizon's tree solved its budget of LPs before the forward polygons reached their deepest."""
 
 
 @dataclass
@@ -478,9 +478,11 @@ class BranchAndBound(Formulation):
         Option("forward", "int", 6, "meet in the middle before each horizon's tree: outer polygons of the states "
                                     "reached from x0 in up to this many segments, met per polytope with the "
                                     "backward ones; a polytope that fails at a segment is removed there, a "
-                                    "horizon with none left is proved infeasible without a tree. The polygons "
-                                    "start one segment deep and are deepened by one when a tree has solved "
-                                    "as many LPs as the deeper layer would cost (0: off; needs graph)", minimum=0),
+                                    "horizon with none left is proved infeasible without a tree. The meet "
+                                    "starts once a tree solves more LPs than the library has polytopes, and "
+                                    "the polygons are deepened by one segment when a tree has solved a "
+                                    "quarter as many LPs as the deeper layer may cost (0: off; needs graph)",
+               minimum=0),
         Option("directions", "int", 64, "backward: support directions of each outer polygon", minimum=3),
         Option("forward_directions", "int", 32, "forward: support directions of each outer polygon", minimum=3),
         Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
