@@ -517,7 +517,7 @@ class BranchAndBound(Formulation):
         stats = {"nodes": 0, "relaxation_lps": 0, "prefix_lps": 0, "leaf_lps": 0, "pruned_distance": 0,
                  "pruned_prefix": 0, "pruned_relaxation": 0, "backward_lps": 0, "backward_node_lps": 0,
                  "pruned_backward": 0, "forward_lps": 0, "meet_lps": 0, "meet_removed": 0, "horizons_by_meet": 0,
-                 "deepened": 0, "pruned_dead": 0}
+                 "deepened": 0, "pruned_dead": 0, "leaf_unproved": 0}
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
         hulls = BackwardHull(builder, sg, problem.xf, stats, opts["directions"], problem.x0, deadline,
@@ -576,8 +576,11 @@ class BranchAndBound(Formulation):
                 status = "solved"
                 break
         else:
-            message = (f"every tree for {horizons_words(first, opts['max_horizon'])} exhausted: proved infeasible "
-                       "on this library")
+            message = (f"every horizon of {horizons_words(first, opts['max_horizon'])} proved infeasible on this "
+                       "library (its tree exhausted, or a segment left without polytopes by the meet)")
+        if stats["leaf_unproved"]:
+            message = "; ".join(filter(None, [message, f"{stats['leaf_unproved']} leaf LPs ended neither optimal nor "
+                                              "infeasible: the horizons called infeasible are not proved"]))
         t_solve = clock.ms
         lps = stats["relaxation_lps"] + stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_lps"] \
             + stats["backward_node_lps"] + stats["forward_lps"] + stats["meet_lps"]
@@ -664,8 +667,9 @@ class BranchAndBound(Formulation):
                 dead: set | None = None):
         """Depth-first over prefixes of length <= l, segment k restricted to alive[k] where the `forward` rule
         gave one; the first feasible leaf's (sequence, omegas), or None. _Budget once the search has solved
-        `budget` LPs. `dead` keeps the prefixes of this horizon proved to have no completion (a restart with
-        smaller alive masks only shrinks their children, so they stay dead)."""
+        `budget` LPs. `dead` keeps the prefixes of this horizon proved to have no completion of l segments:
+        every restriction the proof used (graph, distance, the masks, each a superset of what a plan of l
+        segments uses) is necessary, so the proof holds whatever masks a restart after deepening has."""
         x0, xf, dist = problem.x0, problem.xf, sg.dist
         stack: list[list[int]] = [[]]
         dead = set() if dead is None else dead
@@ -687,7 +691,10 @@ class BranchAndBound(Formulation):
                 W = prefixes.plan(prefix, xf)
                 if W is not None:
                     return prefix, W
-                dead.add(tuple(prefix))
+                if prefixes.status == highspy.HighsModelStatus.kInfeasible:
+                    dead.add(tuple(prefix))
+                else:  # neither a plan nor a proof: the horizon's infeasibility is then not proved
+                    stats["leaf_unproved"] += 1
                 continue
             if k > 0 and opts["distance"] and k - 1 + dist[prefix[-1]] > l - 1:
                 stats["pruned_distance"] += 1
