@@ -597,6 +597,21 @@ def _derivative_coefficients(system: System) -> list[np.ndarray]:
     return out
 
 
+def _ranges(lp: PolytopeLP, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) of c . omega over P for every row c of C: `PolytopeLP.ranges` without fetching the
+    argmax (only the optimal values are needed; about 40 % of the time per LP went to the solution's
+    transfer). An LP that does not end optimal gives inf, so the bound that uses it is not proved."""
+    import highspy
+
+    h, out = lp.h, np.empty((2, len(C)))
+    for side, sign in ((0, -1.0), (1, 1.0)):
+        for i, c in enumerate(C):
+            h.changeColsCost(lp.n, lp._idx, sign * np.asarray(c, dtype=float))
+            h.run()
+            ok = h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+            out[side, i] = sign * h.getObjectiveValue() if ok else sign * np.inf
+    return out[0], out[1]
+
 def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray,
                      at_times: np.ndarray) -> tuple[float, np.ndarray]:
     """A proved bound on max over t in [0, T] and omega in P of |u(t, omega)|, from proved bounds at
@@ -620,7 +635,7 @@ def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.nda
         for k in (0, 1, 3):
             R = rows[k]
             local = _bernstein_to_interval(len(R) - 1, t0 / system.T, t1 / system.T) @ R if len(R) > 1 else R
-            lo, hi = lp.ranges(local)
+            lo, hi = _ranges(lp, local)
             peak.append(float(np.max(np.maximum(np.abs(lo), np.abs(hi)))))
         qd, qdd, q4 = peak
         M = p.inertia * q4 + p.gravity_torque * (qdd + qd**2)

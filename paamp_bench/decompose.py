@@ -439,8 +439,10 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
 # the region budgets of the band methods (`iris.SeedingSettings`), and the continuous method's times:
 # 41 uniform times need margins of about 2 % of u_max for the interpolation bound (docs/formats.md)
 ELLIPSOID_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "certified-band"}
-CONTINUOUS_BAND_SEEDING = {"max_polytopes": 60, "free_fall_first": "grow", "pool_all": 5000, "pool_near": 2000}
+CONTINUOUS_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "grow"}
 CONTINUOUS_BAND_TIMES = 41
+MVIE_SOLVER_NAMES = {"clarabel": "Clarabel (through cvxpy): log-det cone program",
+                     "barrier": "iris.mvie_barrier: log-det and second-order-cone barrier, damped Newton (numpy)"}
 
 
 def _require_conic(method: str) -> None:
@@ -464,7 +466,7 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
     elif method == "ellipsoid-band":
         settings, seeding = BandSettings(), SeedingSettings(**ELLIPSOID_BAND_SEEDING)
     else:
-        settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False)
+        settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier")
         seeding = SeedingSettings(**CONTINUOUS_BAND_SEEDING)
     t0 = time.perf_counter()
     regions, facts = iris_library(system, seed, settings, seeding, workers, progress)
@@ -477,7 +479,7 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
     settings_meta = {k: (list(v) if isinstance(v, tuple) else v)
                      for k, v in {**settings.__dict__, **seeding.__dict__}.items()}
     meta = {"method": method, "seed": seed, "settings": settings_meta,
-            "mvie_solver": "Clarabel (through cvxpy): log-det cone program", **facts,
+            "mvie_solver": MVIE_SOLVER_NAMES[getattr(settings, "mvie", "clarabel")], **facts,
             "build_seconds": round(time.perf_counter() - t0, 3), "workers": workers}
     if "rows_before_prune" in regions[0]:
         meta["rows_before_prune_median"] = float(np.median([r["rows_before_prune"] for r in regions]))

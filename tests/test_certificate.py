@@ -197,6 +197,50 @@ def test_mvie_of_a_box_is_its_inscribed_axis_ellipsoid():
     assert np.sort(np.linalg.eigvalsh(B)) == pytest.approx(np.sort(half), rel=1e-5)
 
 
+
+def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel():
+    """The dedicated barrier MVIE: a box's inscribed axis ellipsoid (known answer), and on committed
+    polytopes of three libraries (30-170 rows, thin band polytopes among them) the cone program's
+    optimum as Clarabel finds it (log det B within 1e-5, centre within 1e-3 of the polytope's scale),
+    strictly inside (|B a_i| + a_i . d <= b_i)."""
+    from paamp_bench.iris import mvie, mvie_barrier
+
+    half = np.array([1.0, 2.0, 0.5, 0.1])
+    A = np.vstack([np.eye(4), -np.eye(4)])
+    b = np.concatenate([half, half]) + np.concatenate([[0.3, 0, 0, 0], [-0.3, 0, 0, 0]])
+    d, B = mvie_barrier(A, b)
+    assert d == pytest.approx([0.3, 0, 0, 0], abs=1e-6)
+    assert np.sort(np.linalg.eigvalsh(B)) == pytest.approx(np.sort(half), rel=1e-5)
+    for sid, role in ((1, "default"), (7, "continuous"), (5, "iris")):
+        lib = load_library(library_path(sid, role), sid)
+        for i in np.linspace(0, lib.m - 1, 4).astype(int):
+            A, b = lib.polytope(i)
+            (d1, B1), (d2, B2) = mvie(A, b), mvie_barrier(A, b)
+            assert np.linalg.slogdet(B2)[1] == pytest.approx(np.linalg.slogdet(B1)[1], abs=1e-5)
+            assert np.abs(d2 - d1).max() <= 1e-3 * np.abs(np.linalg.eigvalsh(B1)).max()
+            assert np.all(np.linalg.norm(A @ B2, axis=1) + A @ d2 <= b + 1e-12)
+
+
+def test_continuous_region_is_proved_for_all_t_by_its_own_margins():
+    """One `continuous-band` region (barrier MVIE): the bound the growth loop proves from its margins is
+    `certify.continuous_bound` of the band's own bounds u_max - mu_j at the 41 times, below u_max; the
+    exact oracle at those times stays within u_max - mu_j; and the MVIE lies inside."""
+    from paamp_bench.certify import continuous_bound, exact_torque_range
+    from paamp_bench.decompose import CONTINUOUS_BAND_TIMES, DecomposeSettings, seed_omegas
+    from paamp_bench.iris import BandSettings, band_region, band_times
+
+    s = get_system(7)
+    seeds, _ = seed_omegas(s, DecomposeSettings())
+    settings = BandSettings(iterations=3, times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier")
+    r = band_region(s, seeds[len(seeds) // 2], settings)
+    times = band_times(s, settings)
+    bound, _ = continuous_bound(s, r["A"], r["b"], times, s.u_max - r["margins"] + 1e-9)
+    assert r["continuous_bound"] == pytest.approx(bound, abs=1e-12) and bound <= s.u_max
+    exact = exact_torque_range(s, r["A"], r["b"], times)
+    assert np.all(np.maximum(exact.u_hi, -exact.u_lo) <= s.u_max - r["margins"] + 1e-7)
+    d, B = r["centre"], r["B"]
+    assert np.all(np.linalg.norm(r["A"] @ B, axis=1) + r["A"] @ d <= r["b"] + 1e-9)
+
 @pytest.mark.parametrize("sid", sorted(SYSTEMS))
 def test_iris_library_is_the_committed_one_and_sound(sid):
     lib = load_library(library_path(sid, "iris"), sid)
