@@ -612,6 +612,7 @@ def _ranges(lp: PolytopeLP, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             out[side, i] = sign * h.getObjectiveValue() if ok else sign * np.inf
     return out[0], out[1]
 
+
 def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray,
                      at_times: np.ndarray) -> tuple[float, np.ndarray]:
     """A proved bound on max over t in [0, T] and omega in P of |u(t, omega)|, from proved bounds at
