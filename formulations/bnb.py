@@ -58,7 +58,14 @@ Structure the general solvers cannot see, each switchable:
   the shifted geometric mean fell from 384 to 333 ms and two queries no longer time out at 10 s.
   F's union of predecessors is an outer polygon of the exact union, so by induction each F_k(j)
   contains the exact set, as B_r(j) does.
-All five are sound: each removes only prefixes that no feasible plan of
+- `child_directions` (with backward >= 2): the union test of a prefix r >= 2 segments short passes
+  when its end-state set E meets the hull of its children's B_r, which is loose: measured on system 1's
+  default library, 1019 of the 1020 children of the prefixes that passed it could not start a
+  completion. So a passing prefix takes E's support values in 16 of the 64 directions (one LP each on
+  the prefix model, the objective changed in place) and drops every child j that a direction separates
+  from B_r(j) (h_E(d) + h_{r,j}(-d) < 0: `BackwardHull.filter_children`); nodes fell 2591 -> 1634 there,
+  and 1582 -> 505 on system 5.
+All six are sound: each removes only prefixes that no feasible plan of
 length l extends (tests/test_formulations.py: a case that an unsound rule would cut,
 the `backward` and `forward` rules' polygons against exact projections, the proved plan inside
 every meet mask).
@@ -72,8 +79,14 @@ node (prefix, backward, leaf) is solved on one Highs object edited in place as t
 (`PrefixModel`: a child appends its segment's rows, backtracking deletes them, each solve warm-starts
 from the last basis): on system 1's default library bnb visits 2.3-2.8x the nodes per second of
 loading each LP afresh (20 s runs, old and new code alternating beside another benchmark process).
-The backward sets' support LPs stop at the first solve that proves the set empty.
-Options: graph, distance, prefix (True), backward (2), directions (64), forward (6), forward_directions (32),
+The backward sets' support LPs stop at the first solve that proves the set empty, and an optimal
+vertex answers every later direction for which its active rows give a dual certificate (lambda =
+A_N^{-T} c >= 0; the value stored is lambda . b_N, a proved bound): on the default libraries 40-44
+directions took about 11 LPs per set. After a change of costs only, the previous basis stays primal
+feasible, so those re-solves use the primal simplex (measured on system 5: 4.7 simplex iterations per
+support LP against 10.2 with the dual simplex).
+Options: graph, distance, prefix (True), backward (2), directions (64), child_directions (16), forward (6),
+forward_directions (32),
 relax (False: measured on systems 3, 4, 7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about
 100-400 ms against about 0.5 ms for a prefix LP, so it is 40-140x slower overall),
 max_horizon (12), min_horizon (1; min = max searches one fixed horizon). Prefix LP results are kept across the horizons of one solve
@@ -96,6 +109,11 @@ from paamp_bench.lp import INF, new_highs, pass_arrays
 from .base import Formulation, Option, Problem, Stopwatch, register
 from .milp import MIN_HORIZON, check_horizons, horizons_words
 
+
+
+# HiGHS simplex_strategy values: the dual simplex (HiGHS's default) for solves after rows or bounds change,
+# the primal simplex for re-solves after a change of costs only (the basis is still primal feasible)
+DUAL_SIMPLEX, PRIMAL_SIMPLEX = 1, 4
 
 
 class _Timeout(Exception):
@@ -270,6 +288,36 @@ class PrefixModel:
             self.h.deleteRows(extra, np.arange(r0, r0 + extra, dtype=np.int32))
         return self.status != highspy.HighsModelStatus.kInfeasible
 
+    def end_supports(self, prefix: list[int], C: np.ndarray) -> np.ndarray:
+        """max of c . omega_k over the prefix's LP for every row c of C (d . H(T): support values of the
+        prefix's exact end-state set in directions d), +inf where a solve is not optimal (nothing may be
+        pruned by it). The costs change in place and are zeroed again after (every other solve is a
+        feasibility LP), so each solve starts from the previous one's basis."""
+        self._sync(prefix)
+        k, n = len(prefix) - 1, self.n
+        cols = np.arange(k * n, (k + 1) * n, dtype=np.int32)
+        self.h.changeObjectiveSense(highspy.ObjSense.kMaximize)
+        self.h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)  # only the costs change
+        values = np.full(len(C), np.inf)
+        try:
+            for d, c in enumerate(C):
+                self.h.changeColsCost(n, cols, c)
+                self.h.run()
+                self.count += 1
+                if self.h.getModelStatus() != highspy.HighsModelStatus.kOptimal:  # the dual simplex, once
+                    self.h.setOptionValue("simplex_strategy", DUAL_SIMPLEX)
+                    self.h.clearSolver()
+                    self.h.run()
+                    self.count += 1
+                    self.h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)
+                if self.h.getModelStatus() == highspy.HighsModelStatus.kOptimal:
+                    values[d] = self.h.getInfo().objective_function_value
+        finally:
+            self.h.setOptionValue("simplex_strategy", DUAL_SIMPLEX)
+            self.h.changeColsCost(n, cols, self._zeros)
+            self.h.changeObjectiveSense(highspy.ObjSense.kMinimize)
+        return values
+
     def plan(self, prefix: list[int], xf) -> np.ndarray | None:
         """The omegas (k, n) of the prefix's LP with H(T) omega_k = xf when it is solved to optimality
         (the leaf test: the full sequence LP), else None."""
@@ -359,28 +407,98 @@ class BackwardHull:
         return None if c is None else (self.CT, c + 1e-9)
 
     def _supports(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, counter: str) -> np.ndarray:
-        """max over {A omega <= b} of c . omega for every row c of C (d . H(0) or d . H(T)), on one reused
-        Highs object whose costs change per direction (the previous optimum stays a primal feasible start).
-        All -inf as soon as a solve proves the set empty (the set does not depend on the direction: measured
-        on system 8's default library this skips 19 of every 20 support LPs); +inf, which prunes nothing,
-        for a direction whose solve ends otherwise."""
+        """max over {A omega <= b} of c . omega for every row c of C (d . H(0) or d . H(T), d in increasing
+        angle), on one reused Highs object whose costs change per direction (the previous optimum stays a
+        primal feasible start). An optimal vertex answers every direction it is also optimal for, by a dual
+        certificate (`_vertex_bounds`), so only directions no earlier vertex answers take an LP: measured on the default
+        libraries of systems 1 and 5, 11 distinct vertices serve 40-44 directions. All -inf as soon as a solve
+        proves the set empty (the set does not depend on the direction: measured on system 8's default
+        library this skips 19 of every 20 support LPs); +inf, which prunes nothing, for a direction whose solve
+        ends otherwise."""
         if time.perf_counter() >= self.deadline:
             raise _Timeout
         n = A.shape[1]
         pass_arrays(self.h, np.zeros(n), sp.csr_matrix(A), np.full(len(b), -INF), b, np.full(n, -INF),
                     np.full(n, INF))
         self.h.changeObjectiveSense(highspy.ObjSense.kMaximize)
+        try:
+            return self._directions(A, b, C, counter)
+        finally:
+            self.h.setOptionValue("simplex_strategy", DUAL_SIMPLEX)  # the next model is new: its rows changed
+
+    def _directions(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, counter: str) -> np.ndarray:
+        """The loop of `_supports` over the directions, on the loaded model."""
+        n = A.shape[1]
         values = np.full(len(C), np.inf)
+        answered = np.zeros(len(C), dtype=bool)
         for d, c in enumerate(C):
+            if answered[d]:
+                continue
+            if d > 0:
+                self.h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)  # only the costs changed
             self.h.changeColsCost(n, self._cols, c)
-            self.h.run()
-            self.stats[counter] += 1
-            status = self.h.getModelStatus()
+            status = self._run_lp(counter)
             if status == highspy.HighsModelStatus.kInfeasible:
                 return np.full(len(C), -np.inf)
             if status == highspy.HighsModelStatus.kOptimal:
                 values[d] = self.h.getInfo().objective_function_value
+                later = np.flatnonzero(~answered)
+                later = later[later > d]
+                bounds = self._vertex_bounds(A, b, C[later])
+                values[later] = np.where(np.isnan(bounds), values[later], bounds)
+                answered[later] = ~np.isnan(bounds)
         return values
+
+    def _run_lp(self, counter: str) -> "highspy.HighsModelStatus":
+        """Solve and count; a primal simplex that ends neither optimal nor infeasible (HiGHS 1.16 says
+        'Unknown' on about 5 % of system 1's forward support LPs) is solved again by the dual simplex."""
+        self.h.run()
+        self.stats[counter] += 1
+        status = self.h.getModelStatus()
+        if status not in (highspy.HighsModelStatus.kOptimal, highspy.HighsModelStatus.kInfeasible) \
+                and self.h.getOptionValue("simplex_strategy")[1] == PRIMAL_SIMPLEX:
+            self.h.setOptionValue("simplex_strategy", DUAL_SIMPLEX)
+            self.h.clearSolver()  # from a fresh basis: a warm dual re-solve also ends 'Unknown' here
+            self.h.run()
+            self.stats[counter] += 1
+            status = self.h.getModelStatus()
+        return status
+
+    def _vertex_bounds(self, A: np.ndarray, b: np.ndarray, C: np.ndarray) -> np.ndarray:
+        """For each objective c (row of C) the current optimal vertex is also optimal for, the proved bound
+        lambda . b_N >= max c . omega over {A omega <= b}; nan for the others. N are the n rows active at the
+        vertex (slack <= 1e-9 (1 + |b|); the basis's nonbasic rows when the vertex is degenerate) and
+        lambda = A_N^{-T} c: lambda >= 0 makes it a dual certificate (c . omega = lambda . A_N omega <=
+        lambda . b_N on the set), accepted when A_N^T lambda = c to 1e-12 and the bound equals c . omega at
+        the vertex to 1e-9 (relative): an ill-conditioned A_N gives a large lambda whose bound is sound but
+        loose by lambda times the active rows' slack. Without n independent active rows (or with a
+        nonbasic column) no direction is answered."""
+        out = np.full(len(C), np.nan)
+        if len(C) == 0:
+            return out
+        n = A.shape[1]
+        omega = np.asarray(self.h.getSolution().col_value)
+        active = b - A @ omega <= 1e-9 * (1.0 + np.abs(b))
+        if active.sum() != n:
+            basis = self.h.getBasis()
+            if any(s != highspy.HighsBasisStatus.kBasic for s in basis.col_status):
+                return out
+            active = np.fromiter((s == highspy.HighsBasisStatus.kUpper for s in basis.row_status), dtype=bool,
+                                 count=len(A))
+            if active.sum() != n:
+                return out
+        try:
+            duals = np.linalg.solve(A[active].T, C.T)
+        except np.linalg.LinAlgError:
+            return out
+        bound, at_vertex = duals.T @ b[active], C @ omega
+        residual = np.abs(A[active].T @ duals - C.T).max(axis=0)
+        # a certificate whose bound is not the vertex's value (an ill-conditioned A_N: a large lambda times the
+        # active rows' slack) is sound but loose: that direction takes its own LP
+        here = np.all(duals >= -1e-12, axis=0) & (residual <= 1e-12 * (1.0 + np.abs(C).max(axis=1))) \
+            & (np.abs(bound - at_vertex) <= 1e-9 * (1.0 + np.abs(at_vertex)))
+        out[here] = bound[here]
+        return out
 
     def union(self, r: int, polytopes: np.ndarray) -> np.ndarray | None:
         """max_i h_{r,i} over the polytopes (the outer polygon of their union), None if all are empty; kept
@@ -447,6 +565,24 @@ class BackwardHull:
         self.stats["meet_lps"] += 1
         return self.h.getModelStatus() != highspy.HighsModelStatus.kInfeasible
 
+    def filter_children(self, prefix: list[int], children: np.ndarray, r: int, prefixes: PrefixModel,
+                        count: int) -> np.ndarray:
+        """The children j whose B_r(j) the prefix's end-state set E may meet (the others cannot start a
+        completion of r segments). E's support values are taken in `count` of the (even number of) backward
+        directions, evenly spread (`PrefixModel.end_supports`, one LP each), and j goes when some direction
+        d separates them: h_E(d) + h_{r,j}(-d) < 0, since a state x in both has d . x <= h_E(d) and
+        -d . x <= h_{r,j}(-d). Both are outer (E's values are LP optima, B_r's outer polygons), so the test is
+        sound. Measured on the default libraries (swing-up): after the union test of `may_complete` passes,
+        this test removes 1012 of 1020 children on system 1 with 16 directions (1019 with 64, as many as
+        one LP per child against its own B_2(j))."""
+        D = len(self.directions)
+        picked = np.unique(np.arange(min(count, D)) * D // min(count, D))
+        h_end = prefixes.end_supports(prefix, self.CT[picked])
+        self.stats["child_lps"] += len(picked)
+        opposite = (picked + D // 2) % D
+        keep = [not np.any(h_end + self.support(r, int(j))[opposite] < -1e-7) for j in children]
+        return children[np.asarray(keep, dtype=bool)]
+
     def may_complete(self, prefix: list[int], children: np.ndarray, r: int, x0,
                      prefixes: PrefixModel | None = None) -> bool:
         """Whether the prefix (feasible from x0) can end in P_r(children) (one LP: the prefix's LP plus a row
@@ -484,6 +620,11 @@ class BranchAndBound(Formulation):
                                     "quarter as many LPs as the deeper layer may cost (0: off; needs graph)",
                minimum=0),
         Option("directions", "int", 64, "backward: support directions of each outer polygon", minimum=3),
+        Option("child_directions", "int", 16, "backward >= 2: a prefix that passes its test with r >= 2 segments "
+                                              "left keeps only the children j whose B_r(j) its end-state set may "
+                                              "meet, separated in this many of the directions (its support "
+                                              "values, one LP each; 0 or an odd directions count: off)",
+               minimum=0),
         Option("forward_directions", "int", 32, "forward: support directions of each outer polygon", minimum=3),
         Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
         Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1),
@@ -517,7 +658,8 @@ class BranchAndBound(Formulation):
         stats = {"nodes": 0, "relaxation_lps": 0, "prefix_lps": 0, "leaf_lps": 0, "pruned_distance": 0,
                  "pruned_prefix": 0, "pruned_relaxation": 0, "backward_lps": 0, "backward_node_lps": 0,
                  "pruned_backward": 0, "forward_lps": 0, "meet_lps": 0, "meet_removed": 0, "horizons_by_meet": 0,
-                 "deepened": 0, "pruned_dead": 0, "leaf_unproved": 0}
+                 "deepened": 0, "pruned_dead": 0, "leaf_unproved": 0, "child_lps": 0,
+                 "pruned_children": 0}
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
         hulls = BackwardHull(builder, sg, problem.xf, stats, opts["directions"], problem.x0, deadline,
@@ -583,7 +725,7 @@ class BranchAndBound(Formulation):
                                               "infeasible: the horizons called infeasible are not proved"]))
         t_solve = clock.ms
         lps = stats["relaxation_lps"] + stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_lps"] \
-            + stats["backward_node_lps"] + stats["forward_lps"] + stats["meet_lps"]
+            + stats["backward_node_lps"] + stats["forward_lps"] + stats["meet_lps"] + stats["child_lps"]
         res = self.base_result(problem, status, settings, t_solve_ms=t_solve, t_build_ms=t_build,
                                nodes=stats["nodes"], lps=lps, message=message, per_horizon=per_horizon)
         res.settings["search_stats"] = stats
@@ -673,12 +815,14 @@ class BranchAndBound(Formulation):
         x0, xf, dist = problem.x0, problem.xf, sg.dist
         stack: list[list[int]] = [[]]
         dead = set() if dead is None else dead
-        lps_before = stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_node_lps"]
+        def tree_lps() -> int:
+            return stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_node_lps"] + stats["child_lps"]
+
+        lps_before = tree_lps()
         while stack:
             if time.perf_counter() >= deadline:
                 raise _Timeout
-            if budget is not None and stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_node_lps"] \
-                    - lps_before >= budget:
+            if budget is not None and tree_lps() - lps_before >= budget:
                 raise _Budget
             prefix = stack.pop()
             stats["nodes"] += 1
@@ -717,6 +861,14 @@ class BranchAndBound(Formulation):
                 stats["pruned_backward"] += 1
                 dead.add(tuple(prefix))
                 continue
+            if near_end and k > 0 and l - k >= 2 and opts["child_directions"] and opts["directions"] % 2 == 0:
+                # the prefix may end in the hull of its children's B_r but miss each of them
+                kept = backward.filter_children(prefix, children, l - k, prefixes, opts["child_directions"])
+                stats["pruned_children"] += len(children) - len(kept)
+                children = kept
+                if len(children) == 0:
+                    dead.add(tuple(prefix))
+                    continue
             if relax is not None:
                 stats["relaxation_lps"] += 1
                 z = relax.solve(allowed, prefix, deadline - time.perf_counter())

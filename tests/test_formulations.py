@@ -158,6 +158,77 @@ def test_bnb_forward_polygons_are_outer_and_the_meet_keeps_every_plan(libraries,
     assert get_method("bnb").run(Problem(lib, x0, xf, time_limit=120, options={"forward": 0})).l == l
 
 
+@pytest.mark.parametrize("sid", [1, 7])
+def test_bnb_support_values_from_reused_vertices_equal_one_lp_per_direction(libraries, sid):
+    """The support LPs answer a direction from an earlier optimal vertex when its dual certificate holds
+    (`BackwardHull._vertex_bounds`): the forward polygons F_2(j) equal a fresh LP per direction on the same
+    rows to 1e-7 (never below it: still outer), with fewer LPs than directions."""
+    from formulations.bnb import BackwardHull, SearchGraph
+    from paamp_bench.builder import FormulationBuilder
+    from paamp_bench.lp import PolytopeLP
+
+    lib = libraries[sid]
+    x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
+    sg = SearchGraph.of(Problem(lib, x0, xf), True)
+    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0}
+    bh = BackwardHull(FormulationBuilder(lib), sg, xf, stats, x0=x0)
+    reached = [j for j in range(lib.m) if np.any(bh.forward(1, j) > -np.inf)]
+    second = [j for j in np.flatnonzero(sg.adj[reached].any(axis=0))]
+    checked = 0
+    for j in second[:40]:
+        lps = stats["forward_lps"]
+        f = bh.forward(2, int(j))
+        rows = bh._start_rows(2, int(j))
+        if rows is None or np.all(f == -np.inf):
+            continue
+        A, b = lib.polytope(int(j))
+        fresh = PolytopeLP(np.vstack([A, rows[0]]), np.concatenate([b, rows[1]])).support(bh.FT)
+        np.testing.assert_allclose(f, fresh, atol=1e-7, rtol=0)
+        assert np.all(f >= fresh - 1e-9)
+        assert stats["forward_lps"] - lps < len(bh.FT)
+        checked += 1
+    assert checked >= 10
+
+
+@pytest.mark.parametrize("sid", [2, 5])
+def test_bnb_child_filter_keeps_the_plan_and_removes_only_dead_children(libraries, sid):
+    """`filter_children` (the `child_directions` rule) keeps the proved plan's polytope after its prefix two
+    segments short, and every child it removes elsewhere has no completion: its two-segment sequence LPs
+    with xf, over all of its goal successors, are infeasible. bnb proves the same l with the rule off."""
+    from formulations.bnb import BackwardHull, PrefixModel, SearchGraph
+    from paamp_bench.builder import FormulationBuilder, SequenceLP
+
+    lib = libraries[sid]
+    x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
+    r = get_method("bnb").run(Problem(lib, x0, xf, time_limit=120))
+    assert r.status == "solved"
+    seq, l = r.sequence, r.l
+    sg = SearchGraph.of(Problem(lib, x0, xf), True)
+    builder = FormulationBuilder(lib)
+    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0, "child_lps": 0}
+    bh = BackwardHull(builder, sg, xf, stats, x0=x0)
+    model, lp = PrefixModel(builder, x0), SequenceLP(builder)
+
+    def children(prefix):
+        return np.flatnonzero(sg.adj[prefix[-1]] & (sg.dist <= 1))
+
+    plan_prefix = seq[:l - 2]
+    assert seq[l - 2] in bh.filter_children(plan_prefix, children(plan_prefix), 2, model, 16)
+    removed, stack = 0, [list(plan_prefix[:-1]) + [int(j)] for j in np.flatnonzero(sg.adj[plan_prefix[-2]])] \
+        if l > 3 else [[int(j)] for j in np.flatnonzero(sg.starts)]
+    for prefix in stack[:30]:
+        if not lp.solve(prefix, x0, None)[0]:
+            continue
+        kids = children(prefix)
+        kept = bh.filter_children(prefix, kids, 2, model, 16)
+        for j in sorted(set(kids) - set(kept))[:4]:
+            removed += 1
+            goals = np.flatnonzero(sg.adj[j] & sg.goals)
+            assert not any(lp.solve(prefix + [int(j), int(g)], x0, xf)[0] for g in goals), (prefix, j)
+    assert removed >= 5
+    assert get_method("bnb").run(Problem(lib, x0, xf, time_limit=120, options={"child_directions": 0})).l == l
+
+
 def test_bnb_meet_proves_the_horizon_the_tree_finds_hard(libraries):
     """On system 1's default library the horizon one below the minimum (l = 5) took the tree alone 71 599
     nodes (about 20 s); with the `forward` rule the meet proves it after a small tree, and the minimal
