@@ -109,7 +109,12 @@ def cmd_decompose(args) -> int:
     from .decompose import decompose, library_role, write_library_facts
     from .library import library_path
 
-    out = Path(args.out) if args.out else library_path(args.system, library_role(args.method))
+    role = library_role(args.method)
+    if args.max_polytopes is not None or args.coverage_target is not None:
+        # another budget of the method: its own role, never the committed default
+        role = f"{'ellipsoid-band' if role == 'default' else role}-budget-{args.max_polytopes or 'default'}" + \
+            ("" if args.coverage_target is None else f"-target-{round(100 * args.coverage_target)}")
+    out = Path(args.out) if args.out else library_path(args.system, role)
     # every check before the build, which takes seconds to minutes
     if out.is_dir():
         raise InputError(f"--out {out}: is a folder; give a .npz file name")
@@ -119,7 +124,8 @@ def cmd_decompose(args) -> int:
         raise InputError(f"--out {out}: folder {out.parent} does not exist")
     if out.exists() and not args.force:
         raise InputError(f"--out {out}: exists (a committed library?); pass --force to replace it")
-    lib = decompose(args.system, args.method, args.seed, workers=args.workers, progress=None)
+    lib = decompose(args.system, args.method, args.seed, workers=args.workers, progress=None,
+                    max_polytopes=args.max_polytopes, coverage_target=args.coverage_target)
     from .certify import library_certificate
 
     times = _certified_times(lib)
@@ -277,10 +283,10 @@ def cmd_direct(args) -> int:
 
 
 def cmd_subset(args) -> int:
-    from .subsets import write_subsets
+    from .subsets import FAMILY_SIZES, write_subsets
 
     for sid in args.systems or sorted(SYSTEMS):
-        for path in write_subsets(sid, args.sizes, args.parent):
+        for path in write_subsets(sid, args.sizes or FAMILY_SIZES, args.parent):
             print(f"system {sid}: {path}")
     return 0
 
@@ -484,6 +490,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--force", action="store_true", help="replace an existing library file")
     s.add_argument("--workers", type=_positive_int("--workers"), default=None,
                    help="processes (default: all cores)")
+    s.add_argument("--max-polytopes", type=_positive_int("--max-polytopes"), default=None,
+                   help="region budget of iris, ellipsoid-band and continuous-band (default: theirs, 60-200); "
+                        "the file is then system-K-METHOD-budget-N.npz unless --out names one")
+    s.add_argument("--coverage-target", type=float, default=None,
+                   help="seed-pool coverage at which iris, ellipsoid-band and continuous-band stop (default 0.95 of "
+                        "W_d, 0.98 near x0 and xf; 1: grow until the budget); adds -target-PERCENT to the file name")
 
     s = command("certify", "derive and store a library's soundness certificate (re-checked on every load)",
                 cmd_certify)
@@ -541,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--systems", type=lambda t: [_system_arg(x) for x in t.split(",")],
                    help="systems, comma-separated (default: all eight)")
     s.add_argument("--sizes", type=lambda t: [_positive_int("--sizes")(x) for x in t.split(",")],
-                   default=[50, 100, 150], help="sizes M, comma-separated (default 50,100,150)")
+                   default=None, help="sizes M, comma-separated (default 25,50,100,150)")
     s.add_argument("--parent", default="default", help="the library role to cut (default: default)")
 
     s = command("queries", "write (or check) each system's committed query set: the swing-up, planted queries "

@@ -53,7 +53,7 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -378,8 +378,12 @@ def build_one(args) -> dict | None:
 
 def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
               settings: DecomposeSettings | None = None, workers: int | None = None,
-              progress: bool | None = None) -> PolytopeLibrary:
-    """Build the certified polytope library of a system (parallel over seeds)."""
+              progress: bool | None = None, max_polytopes: int | None = None,
+              coverage_target: float | None = None) -> PolytopeLibrary:
+    """Build the certified polytope library of a system (parallel over seeds). For the coverage-seeded
+    methods (iris, ellipsoid-band, continuous-band) `max_polytopes` replaces the region budget and
+    `coverage_target` the seed pools' coverage targets (all and near x0/xf alike; 1 grows until the
+    budget or the pools run out); both are stored in the library's meta with the other seeding settings."""
     from .progress import progress_bar
 
     system = system if isinstance(system, System) else get_system(system)
@@ -387,8 +391,18 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
         raise InputError(f"unknown decomposition method {method!r}: choose from {', '.join(METHODS)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    if max_polytopes is not None and (isinstance(max_polytopes, bool) or not isinstance(max_polytopes, (int, np.integer))
+                                      or max_polytopes < 1):
+        raise InputError(f"max_polytopes must be a positive integer, got {max_polytopes!r}")
+    if coverage_target is not None and not (isinstance(coverage_target, (int, float, np.floating))
+                                            and 0 < coverage_target <= 1):
+        raise InputError(f"coverage_target must be in (0, 1], got {coverage_target!r}")
     if method in ("iris", "ellipsoid-band", "continuous-band"):
-        return _decompose_iris(system, method, int(seed), workers or min(2, os.cpu_count() or 1), progress)
+        return _decompose_iris(system, method, int(seed), workers or min(2, os.cpu_count() or 1), progress,
+                               max_polytopes, coverage_target)
+    if max_polytopes is not None or coverage_target is not None:
+        raise InputError(f"method {method} has no region budget (its seeds are a fixed grid): --max-polytopes "
+                         "and --coverage-target apply to iris, ellipsoid-band and continuous-band")
     settings = settings or DecomposeSettings()
     if method == "paper" and settings.metric == "ellipsoid":
         _require_conic(method)
@@ -454,7 +468,8 @@ def _require_conic(method: str) -> None:
                          "pip install 'paamp-bench[build]'") from None
 
 
-def _decompose_iris(system: System, method: str, seed: int, workers: int, progress: bool | None) -> PolytopeLibrary:
+def _decompose_iris(system: System, method: str, seed: int, workers: int, progress: bool | None,
+                    max_polytopes: int | None = None, coverage_target: float | None = None) -> PolytopeLibrary:
     """Methods `iris`, `ellipsoid-band` and `continuous-band` (`paamp_bench.iris`): ellipsoid IRIS with
     exact separation; ellipsoid-grown band polytopes pruned by the exact oracle; the same band polytopes
     at 41 times with the margins that prove them for all t. All with coverage-driven seeds."""
@@ -468,6 +483,10 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
     else:
         settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier")
         seeding = SeedingSettings(**CONTINUOUS_BAND_SEEDING)
+    if max_polytopes is not None:  # a larger (or smaller) budget of the same method: the library-size family
+        seeding = replace(seeding, max_polytopes=int(max_polytopes))
+    if coverage_target is not None:  # 1: grow until the budget (or the seed pools) run out
+        seeding = replace(seeding, target_all=float(coverage_target), target_near=float(coverage_target))
     t0 = time.perf_counter()
     regions, facts = iris_library(system, seed, settings, seeding, workers, progress)
     if not regions:

@@ -453,13 +453,19 @@ def _library_m(system_id: int, role: str) -> int | None:
         return int(json.loads(str(data["meta"])).get("m"))
 
 
+# the library-size family's members besides the default library: its first M polytopes, and a larger
+# region budget of its method (`decompose --max-polytopes M`) with that library's first M
+LIBRARY_SIZE_ROLES = r"^(?:ellipsoid-band-budget-\d+(?:-target-\d+)?-)?first-\d+$|^ellipsoid-band-budget-\d+(?:-target-\d+)?$"
+
+
 def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
     """The swing-up cells of the two scaling families, with `family` (library size | horizon) and `size`:
-    library size: a method at its default options on the nested sub-libraries first-M and on the default
-    library itself (m its polytope count), for the methods run on a sub-library; horizon: a method with
-    min_horizon = max_horizon = l (one fixed horizon), on the default library."""
+    library size: a method at its default options on the default library's method at budget M (m its
+    polytope count): the nested sub-libraries first-M of the default library, the default library itself,
+    and the larger budgets ellipsoid-band-budget-M with their first-M, for the methods run on a sub-library;
+    horizon: a method with min_horizon = max_horizon = l (one fixed horizon), on the default library."""
     c = cells[~cells.in_set]
-    sub = c.library_role.str.match(r"^first-\d+$")
+    sub = c.library_role.str.match(LIBRARY_SIZE_ROLES)
     on_sub = set(c[sub].method)
     m_fam = c[(sub | (c.library_role == "default")) & (c.variant_label == "default") & c.method.isin(on_sub)].copy()
     m_fam["size"] = [_library_m(int(r.system), r.library_role) for r in m_fam.itertuples()]
@@ -640,9 +646,11 @@ SECTIONS = (
      "(120 s, extended tier). `horizons L tried` lists each horizon's outcome. bnb, the fastest MILP of the "
      "minimal-horizon track and direct transcription are the same run's records."),
     ("scaling", "Scaling families: how solve time grows with the library size and the horizon",
-     "Library size: each method at its default options on the nested sub-libraries `first-M` (the first M "
-     "polytopes of the default library in build order, certificate kept; `python -m paamp_bench subset`) and "
-     "on the default library itself. Horizon: one fixed horizon l per cell (min_horizon = max_horizon = l; "
+     "Library size: each method at its default options on libraries of the default method (ellipsoid-band) "
+     "with region budgets from 25 to 800: the nested sub-libraries `first-M` (the first M polytopes of the "
+     "default library in build order, certificate kept; `python -m paamp_bench subset`), the default library "
+     "itself (budget 200), `ellipsoid-band-budget-800` (`decompose --max-polytopes 800`; the build stops "
+     "earlier when its seed pools reach their coverage targets) and its first 400. Horizon: one fixed horizon l per cell (min_horizon = max_horizon = l; "
      "below the minimal horizon the answer is a proof of infeasibility). Fit: log(t_solve + "
      f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l (rate), by maximum likelihood "
      "with the timed-out cells right-censored at their limit (a Tobit model; they are neither dropped nor "

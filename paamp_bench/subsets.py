@@ -23,7 +23,7 @@ from .certificate import Certificate
 from .errors import InputError
 from .library import PolytopeLibrary, library_path, load_library
 
-FAMILY_SIZES = (50, 100, 150)  # with the parent itself (m about 190-200) the family's largest member
+FAMILY_SIZES = (25, 50, 100, 150)  # with the parent itself (m about 190-200) the family's largest member
 
 
 def subset_role(size: int) -> str:
