@@ -110,6 +110,8 @@ def cmd_decompose(args) -> int:
     from .library import library_path
 
     role = library_role(args.method)
+    if args.coverage_target is not None and not 0 < args.coverage_target <= 1:  # nan fails too
+        raise InputError(f"--coverage-target must be in (0, 1], got {args.coverage_target}")
     if args.max_polytopes is not None or args.coverage_target is not None:
         # another budget of the method: its own role, never the committed default
         role = f"{'ellipsoid-band' if role == 'default' else role}-budget-{args.max_polytopes or 'default'}" + \

@@ -75,6 +75,8 @@ def test_every_flag_has_help():
     (["decompose", "--system", "8", "--method", "paper", "--max-polytopes", "5", "--out", "/tmp/paamp-budget.npz"],
      "method paper has no region budget"),
     (["decompose", "--system", "8", "--method", "iris", "--max-polytopes", "5", "--out", "/tmp"], "is a folder"),
+    (["decompose", "--system", "8", "--coverage-target", "nan"], "--coverage-target must be in (0, 1]"),
+    (["decompose", "--system", "8", "--coverage-target", "1.5"], "--coverage-target must be in (0, 1]"),
     (["run-all", "--quick", "--results", "/nonexistent/dir/records"], "does not exist"),
     (["run-all", "--grid", "nope"], "named grids: extended, paper, quick"),
     (["run-all", "--quick", "--time-limit", "-5"], "time limit (s) must be a positive number"),
