@@ -646,11 +646,12 @@ SECTIONS = (
      "(120 s, extended tier). `horizons L tried` lists each horizon's outcome. bnb, the fastest MILP of the "
      "minimal-horizon track and direct transcription are the same run's records."),
     ("scaling", "Scaling families: how solve time grows with the library size and the horizon",
-     "Library size: each method at its default options on libraries of the default method (ellipsoid-band) "
-     "with region budgets from 25 to 800: the nested sub-libraries `first-M` (the first M polytopes of the "
-     "default library in build order, certificate kept; `python -m paamp_bench subset`), the default library "
-     "itself (budget 200), `ellipsoid-band-budget-800` (`decompose --max-polytopes 800`; the build stops "
-     "earlier when its seed pools reach their coverage targets) and its first 400. Horizon: one fixed horizon l per cell (min_horizon = max_horizon = l; "
+     "Library size: each method at its default options on libraries of the default method (ellipsoid-band): "
+     "the nested sub-libraries `first-M` (the first M polytopes of the default library in build order, "
+     "certificate kept; `python -m paamp_bench subset`), the default library itself (200 regions grown), and "
+     "where built `ellipsoid-band-budget-800-target-100` (`decompose --max-polytopes 800 --coverage-target 1`: "
+     "800 regions grown, those that cover no seed point alone dropped) with its first 300. Horizon: one fixed "
+     "horizon l per cell (min_horizon = max_horizon = l; "
      "below the minimal horizon the answer is a proof of infeasibility). Fit: log(t_solve + "
      f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l (rate), by maximum likelihood "
      "with the timed-out cells right-censored at their limit (a Tobit model; they are neither dropped nor "
