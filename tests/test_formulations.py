@@ -161,8 +161,11 @@ def test_bnb_forward_polygons_are_outer_and_the_meet_keeps_every_plan(libraries,
 @pytest.mark.parametrize("sid", [1, 7])
 def test_bnb_support_values_from_reused_vertices_equal_one_lp_per_direction(libraries, sid):
     """The support LPs answer a direction from an earlier optimal vertex when its dual certificate holds
-    (`BackwardHull._vertex_bounds`): the forward polygons F_2(j) equal a fresh LP per direction on the same
-    rows to 1e-7 (never below it: still outer), with fewer LPs than directions."""
+    (`BackwardHull._vertex_bounds`): the forward polygons F_2(j) and F_3(j) equal a fresh LP per direction
+    on the same rows to 1e-7 (never below it: still outer, and never +inf where an LP has an optimum), with
+    fewer LPs than directions in all. Every F_2 is checked: the primal simplex's re-solves end 'Unknown'
+    on a few percent of them, and without the dual fallback those directions were +inf (sound but
+    weak; on system 1 it cost the meet its proof of horizon 5)."""
     from formulations.bnb import BackwardHull, SearchGraph
     from paamp_bench.builder import FormulationBuilder
     from paamp_bench.lp import PolytopeLP
@@ -172,22 +175,22 @@ def test_bnb_support_values_from_reused_vertices_equal_one_lp_per_direction(libr
     sg = SearchGraph.of(Problem(lib, x0, xf), True)
     stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0}
     bh = BackwardHull(FormulationBuilder(lib), sg, xf, stats, x0=x0)
-    reached = [j for j in range(lib.m) if np.any(bh.forward(1, j) > -np.inf)]
-    second = [j for j in np.flatnonzero(sg.adj[reached].any(axis=0))]
-    checked = 0
-    for j in second[:40]:
-        lps = stats["forward_lps"]
-        f = bh.forward(2, int(j))
-        rows = bh._start_rows(2, int(j))
-        if rows is None or np.all(f == -np.inf):
-            continue
-        A, b = lib.polytope(int(j))
-        fresh = PolytopeLP(np.vstack([A, rows[0]]), np.concatenate([b, rows[1]])).support(bh.FT)
-        np.testing.assert_allclose(f, fresh, atol=1e-7, rtol=0)
-        assert np.all(f >= fresh - 1e-9)
-        assert stats["forward_lps"] - lps < len(bh.FT)
-        checked += 1
-    assert checked >= 10
+    checked, lps, directions = 0, 0, 0
+    for k in (2, 3):
+        reached = [j for j in range(lib.m) if np.any(bh.forward(k - 1, j) > -np.inf)]
+        for j in np.flatnonzero(sg.adj[reached].any(axis=0))[:None if k == 2 else 30]:
+            before = stats["forward_lps"]
+            f = bh.forward(k, int(j))
+            rows = bh._start_rows(k, int(j))
+            if rows is None or np.all(f == -np.inf):
+                continue
+            lps, directions = lps + stats["forward_lps"] - before, directions + len(bh.FT)
+            A, b = lib.polytope(int(j))
+            fresh = PolytopeLP(np.vstack([A, rows[0]]), np.concatenate([b, rows[1]])).support(bh.FT)
+            np.testing.assert_allclose(f, fresh, atol=1e-7, rtol=0, err_msg=f"F_{k}({j})")
+            assert np.all(f >= fresh - 1e-9)
+            checked += 1
+    assert checked >= 20 and lps < directions / 2
 
 
 @pytest.mark.parametrize("sid", [2, 5])
