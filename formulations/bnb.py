@@ -79,12 +79,18 @@ node (prefix, backward, leaf) is solved on one Highs object edited in place as t
 (`PrefixModel`: a child appends its segment's rows, backtracking deletes them, each solve warm-starts
 from the last basis): on system 1's default library bnb visits 2.3-2.8x the nodes per second of
 loading each LP afresh (20 s runs, old and new code alternating beside another benchmark process).
-The backward sets' support LPs stop at the first solve that proves the set empty, and an optimal
-vertex answers every later direction for which its active rows give a dual certificate (lambda =
-A_N^{-T} c >= 0; the value stored is lambda . b_N, a proved bound): on the default libraries 40-44
-directions took about 11 LPs per set. After a change of costs only, the previous basis stays primal
-feasible, so those re-solves use the primal simplex (measured on system 5: 4.7 simplex iterations per
-support LP against 10.2 with the dual simplex).
+The backward and forward sets' support values stop at the first solve that proves the set empty. The
+first direction of a set is one HiGHS solve; every later one is reached from the last optimal vertex by
+simplex pivots in numpy (`BackwardHull._walk`: leave the active row whose multiplier is negative, ratio
+test; about 3 pivots per walk), and a vertex answers every direction for which its active rows give
+a dual certificate (lambda = A_N^{-T} c >= 0; the value stored is lambda . b_N, a proved bound however the
+vertex was found). HiGHS solves a direction only where a walk fails (a singular active set, an unbounded edge, cycling,
+or a certificate that fails its checks).
+Measured on system 1's default library (swing-up, same tree): support solves 2115 -> 432 HiGHS runs
+(5242 pivots), t_solve 1.45-1.55 -> 1.18-1.25 s (single runs); a warm HiGHS support re-solve costs about 70 microseconds even
+at one iteration. After a change of costs only, the previous basis stays primal feasible, so HiGHS's
+re-solves use the primal simplex (measured on system 5: 5.1 simplex iterations per support LP against
+7.1 with the dual simplex).
 Options: graph, distance, prefix (True), backward (2), directions (64), child_directions (16), forward (6),
 forward_directions (32),
 relax (False: measured on systems 3, 4, 7, 8 it cuts nodes by 2-3x but each warm-started hull LP costs about
@@ -100,7 +106,6 @@ from dataclasses import dataclass
 
 import highspy
 import numpy as np
-import scipy.sparse as sp
 
 from paamp_bench.builder import FormulationBuilder
 from paamp_bench.errors import InputError
@@ -110,10 +115,25 @@ from .base import Formulation, Option, Problem, Stopwatch, register
 from .milp import MIN_HORIZON, check_horizons, horizons_words
 
 
-
 # HiGHS simplex_strategy values: the dual simplex (HiGHS's default) for solves after rows or bounds change,
 # the primal simplex for re-solves after a change of costs only (the basis is still primal feasible)
 DUAL_SIMPLEX, PRIMAL_SIMPLEX = 1, 4
+# `BackwardHull._walk` gives up after this many pivots per column (then HiGHS solves)
+WALK_PIVOTS = 4
+
+
+class _DenseRows:
+    """A dense matrix in the CSR attributes `lp.pass_arrays` reads (shape, nnz, indptr, indices, data),
+    built by numpy: scipy's csr_matrix costs about 50 microseconds per small polytope (measured), and
+    the support and meet LPs load about 800 of them per swing-up on system 1."""
+
+    def __init__(self, A: np.ndarray) -> None:
+        nonzero = A != 0.0
+        self.shape = A.shape
+        self.indptr = np.concatenate([[0], np.cumsum(nonzero.sum(axis=1))]).astype(np.int32)
+        self.indices = np.nonzero(nonzero)[1].astype(np.int32)
+        self.data = A[nonzero]
+        self.nnz = len(self.data)
 
 
 class _Timeout(Exception):
@@ -343,6 +363,7 @@ class BackwardHull:
     def __init__(self, builder: FormulationBuilder, sg: "SearchGraph", xf, stats: dict, directions: int = 64,
                  x0=None, deadline: float = np.inf, forward_directions: int = 32):
         self.builder, self.sg, self.stats, self.deadline = builder, sg, stats, deadline
+        stats.setdefault("support_pivots", 0)
         angles = np.linspace(0, 2 * np.pi, directions, endpoint=False)
         self.directions = np.column_stack([np.cos(angles), np.sin(angles)])
         self.xf = np.asarray(xf, float)
@@ -408,17 +429,15 @@ class BackwardHull:
 
     def _supports(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, counter: str) -> np.ndarray:
         """max over {A omega <= b} of c . omega for every row c of C (d . H(0) or d . H(T), d in increasing
-        angle), on one reused Highs object whose costs change per direction (the previous optimum stays a
-        primal feasible start). An optimal vertex answers every direction it is also optimal for, by a dual
-        certificate (`_vertex_bounds`), so only directions no earlier vertex answers take an LP: measured on the default
-        libraries of systems 1 and 5, 11 distinct vertices serve 40-44 directions. All -inf as soon as a solve
-        proves the set empty (the set does not depend on the direction: measured on system 8's default
-        library this skips 19 of every 20 support LPs); +inf, which prunes nothing, for a direction whose solve
-        ends otherwise."""
+        angle), on one reused Highs object (`_directions`: one solve, then numpy pivots from vertex to
+        vertex, each value proved by its dual certificate). All -inf as soon as a solve proves the set
+        empty (the set does not depend on the direction: measured on system 8's default library this
+        skips 19 of every 20 support LPs); +inf, which prunes nothing, for a direction whose solve ends
+        otherwise."""
         if time.perf_counter() >= self.deadline:
             raise _Timeout
         n = A.shape[1]
-        pass_arrays(self.h, np.zeros(n), sp.csr_matrix(A), np.full(len(b), -INF), b, np.full(n, -INF),
+        pass_arrays(self.h, np.zeros(n), _DenseRows(A), np.full(len(b), -INF), b, np.full(n, -INF),
                     np.full(n, INF))
         self.h.changeObjectiveSense(highspy.ObjSense.kMaximize)
         try:
@@ -427,27 +446,49 @@ class BackwardHull:
             self.h.setOptionValue("simplex_strategy", DUAL_SIMPLEX)  # the next model is new: its rows changed
 
     def _directions(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, counter: str) -> np.ndarray:
-        """The loop of `_supports` over the directions, on the loaded model."""
-        n = A.shape[1]
+        """The loop of `_supports` over the directions, on the loaded model. The first direction is one
+        HiGHS solve; each later one not yet answered is reached from the last optimal vertex by simplex
+        pivots in numpy (`_walk`), and a HiGHS solve only where the walk fails. Every value a vertex gives
+        carries its own dual certificate (`_certified`), so it is a proved bound however it was found."""
         values = np.full(len(C), np.inf)
-        answered = np.zeros(len(C), dtype=bool)
-        for d, c in enumerate(C):
-            if answered[d]:
+        todo = np.ones(len(C), dtype=bool)
+        vertex = None
+        solves = 0
+        d = 0
+        while d < len(C):
+            if not todo[d]:
+                d += 1
                 continue
-            if d > 0:
-                self.h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)  # only the costs changed
-            self.h.changeColsCost(n, self._cols, c)
-            status = self._run_lp(counter)
-            if status == highspy.HighsModelStatus.kInfeasible:
-                return np.full(len(C), -np.inf)
-            if status == highspy.HighsModelStatus.kOptimal:
+            if vertex is not None:
+                vertex = self._walk(A, b, C[d], vertex)
+            if vertex is None:
+                status = self._solve_direction(C[d], counter, warm=solves > 0)
+                solves += 1
+                if status == highspy.HighsModelStatus.kInfeasible:
+                    return np.full(len(C), -np.inf)
+                todo[d] = False
+                if status != highspy.HighsModelStatus.kOptimal:
+                    continue  # +inf: this direction prunes nothing
                 values[d] = self.h.getInfo().objective_function_value
-                later = np.flatnonzero(~answered)
-                later = later[later > d]
-                bounds = self._vertex_bounds(A, b, C[later])
-                values[later] = np.where(np.isnan(bounds), values[later], bounds)
-                answered[later] = ~np.isnan(bounds)
+                vertex = self._vertex(A, b)
+                if vertex is None:
+                    continue
+            rest = np.flatnonzero(todo)
+            bounds = self._certified(A, b, C[rest], vertex)
+            answered = ~np.isnan(bounds)
+            values[rest[answered]] = bounds[answered]
+            todo[rest[answered]] = False
+            if todo[d]:  # the walk's last vertex did not pass the certificate's checks: HiGHS for this one
+                vertex = None
         return values
+
+    def _solve_direction(self, c: np.ndarray, counter: str, warm: bool) -> "highspy.HighsModelStatus":
+        """max c . omega on the loaded model by HiGHS: the primal simplex when an earlier solve left a
+        basis (only the costs changed since), else the dual simplex."""
+        if warm:
+            self.h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)
+        self.h.changeColsCost(len(c), self._cols, c)
+        return self._run_lp(counter)
 
     def _run_lp(self, counter: str) -> "highspy.HighsModelStatus":
         """Solve and count; a primal simplex that ends neither optimal nor infeasible (HiGHS 1.16 says
@@ -464,35 +505,72 @@ class BackwardHull:
             status = self.h.getModelStatus()
         return status
 
-    def _vertex_bounds(self, A: np.ndarray, b: np.ndarray, C: np.ndarray) -> np.ndarray:
-        """For each objective c (row of C) the current optimal vertex is also optimal for, the proved bound
-        lambda . b_N >= max c . omega over {A omega <= b}; nan for the others. N are the n rows active at the
-        vertex (slack <= 1e-9 (1 + |b|); the basis's nonbasic rows when the vertex is degenerate) and
-        lambda = A_N^{-T} c: lambda >= 0 makes it a dual certificate (c . omega = lambda . A_N omega <=
-        lambda . b_N on the set), accepted when A_N^T lambda = c to 1e-12 and the bound equals c . omega at
-        the vertex to 1e-9 (relative): an ill-conditioned A_N gives a large lambda whose bound is sound but
-        loose by lambda times the active rows' slack. Without n independent active rows (or with a
-        nonbasic column) no direction is answered."""
-        out = np.full(len(C), np.nan)
-        if len(C) == 0:
-            return out
+    def _vertex(self, A: np.ndarray, b: np.ndarray) -> tuple | None:
+        """The HiGHS optimum as a vertex (omega, N, A_N^{-1}): N are the n rows active at omega (slack <=
+        1e-9 (1 + |b|); the basis's nonbasic rows when the vertex is degenerate); None without n
+        independent active rows (or with a nonbasic column)."""
         n = A.shape[1]
         omega = np.asarray(self.h.getSolution().col_value)
         active = b - A @ omega <= 1e-9 * (1.0 + np.abs(b))
         if active.sum() != n:
             basis = self.h.getBasis()
             if any(s != highspy.HighsBasisStatus.kBasic for s in basis.col_status):
-                return out
+                return None
             active = np.fromiter((s == highspy.HighsBasisStatus.kUpper for s in basis.row_status), dtype=bool,
                                  count=len(A))
             if active.sum() != n:
-                return out
+                return None
+        N = np.flatnonzero(active)
         try:
-            duals = np.linalg.solve(A[active].T, C.T)
+            return omega, N, np.linalg.inv(A[N])
         except np.linalg.LinAlgError:
+            return None
+
+    def _walk(self, A: np.ndarray, b: np.ndarray, c: np.ndarray, vertex: tuple) -> tuple | None:
+        """The primal simplex for max c . omega over {A omega <= b} in numpy, from a vertex of the set:
+        while some multiplier lambda_r of lambda = A_N^{-T} c is negative, leave row N_r along the edge
+        delta = -A_N^{-1} e_r (c . delta = -lambda_r > 0) up to the first row it reaches (ratio test), and
+        recompute the vertex from its n rows. Returns the vertex where lambda >= 0 (a dual certificate for
+        c), or None after `WALK_PIVOTS` n pivots (degenerate cycling), an unbounded edge or a singular A_N:
+        HiGHS then solves. One pivot costs an n x n inverse, a few products and a ratio test over the set's
+        rows, about 25 microseconds against about 70 for a warm HiGHS run of one iteration (measured)."""
+        omega, N, inverse = vertex
+        for _ in range(WALK_PIVOTS * len(N)):
+            duals = inverse.T @ c
+            r = int(np.argmin(duals))
+            if duals[r] >= -1e-12:
+                return omega, N, inverse
+            delta = -inverse[:, r]
+            rate = A @ delta
+            rate[N] = 0.0
+            reach = np.flatnonzero(rate > 1e-12)
+            if len(reach) == 0:
+                return None
+            steps = np.maximum(b[reach] - A[reach] @ omega, 0.0) / rate[reach]
+            N = N.copy()
+            N[r] = reach[np.argmin(steps)]
+            try:
+                inverse = np.linalg.inv(A[N])
+            except np.linalg.LinAlgError:
+                return None
+            omega = inverse @ b[N]
+            self.stats["support_pivots"] += 1
+        return None
+
+    def _certified(self, A: np.ndarray, b: np.ndarray, C: np.ndarray, vertex: tuple) -> np.ndarray:
+        """For each objective c (row of C) the vertex (omega, N, A_N^{-1}) is optimal for, the proved bound
+        lambda . b_N >= max c . omega over {A omega <= b}; nan for the others. lambda = A_N^{-T} c >= 0 makes
+        it a dual certificate (c . omega = lambda . A_N omega <= lambda . b_N on the set), accepted when
+        A_N^T lambda = c to 1e-12 and the bound equals c . omega at the vertex to 1e-9 (relative): an
+        ill-conditioned A_N gives a large lambda whose bound is sound but loose by lambda times the active
+        rows' slack."""
+        out = np.full(len(C), np.nan)
+        if len(C) == 0:
             return out
-        bound, at_vertex = duals.T @ b[active], C @ omega
-        residual = np.abs(A[active].T @ duals - C.T).max(axis=0)
+        omega, N, inverse = vertex
+        duals = inverse.T @ C.T
+        bound, at_vertex = duals.T @ b[N], C @ omega
+        residual = np.abs(A[N].T @ duals - C.T).max(axis=0)
         # a certificate whose bound is not the vertex's value (an ill-conditioned A_N: a large lambda times the
         # active rows' slack) is sound but loose: that direction takes its own LP
         here = np.all(duals >= -1e-12, axis=0) & (residual <= 1e-12 * (1.0 + np.abs(C).max(axis=1))) \
@@ -559,7 +637,7 @@ class BackwardHull:
         if time.perf_counter() >= self.deadline:
             raise _Timeout
         n = A.shape[1]
-        pass_arrays(self.h, np.zeros(n), sp.csr_matrix(A), np.full(len(b), -INF), b, np.full(n, -INF),
+        pass_arrays(self.h, np.zeros(n), _DenseRows(A), np.full(len(b), -INF), b, np.full(n, -INF),
                     np.full(n, INF))
         self.h.run()
         self.stats["meet_lps"] += 1
@@ -659,7 +737,7 @@ class BranchAndBound(Formulation):
                  "pruned_prefix": 0, "pruned_relaxation": 0, "backward_lps": 0, "backward_node_lps": 0,
                  "pruned_backward": 0, "forward_lps": 0, "meet_lps": 0, "meet_removed": 0, "horizons_by_meet": 0,
                  "deepened": 0, "pruned_dead": 0, "leaf_unproved": 0, "child_lps": 0,
-                 "pruned_children": 0}
+                 "pruned_children": 0, "support_pivots": 0}
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
         hulls = BackwardHull(builder, sg, problem.xf, stats, opts["directions"], problem.x0, deadline,

@@ -132,7 +132,7 @@ def test_bnb_forward_polygons_are_outer_and_the_meet_keeps_every_plan(libraries,
     lib = libraries[sid]
     x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
     sg = SearchGraph.of(Problem(lib, x0, xf), True)
-    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0}
+    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0, "support_pivots": 0}
     bh = BackwardHull(FormulationBuilder(lib), sg, xf, stats, x0=x0)
     seg = lib.system.segment
     for j in np.flatnonzero(sg.starts)[:6]:
@@ -159,12 +159,13 @@ def test_bnb_forward_polygons_are_outer_and_the_meet_keeps_every_plan(libraries,
 
 
 @pytest.mark.parametrize("sid", [1, 7])
-def test_bnb_support_values_from_reused_vertices_equal_one_lp_per_direction(libraries, sid):
-    """The support LPs answer a direction from an earlier optimal vertex when its dual certificate holds
-    (`BackwardHull._vertex_bounds`): the forward polygons F_2(j) and F_3(j) equal a fresh LP per direction
-    on the same rows to 1e-7 (never below it: still outer, and never +inf where an LP has an optimum), with
-    fewer LPs than directions in all. Every F_2 is checked: the primal simplex's re-solves end 'Unknown'
-    on a few percent of them, and without the dual fallback those directions were +inf (sound but
+def test_bnb_support_values_from_pivots_and_reused_vertices_equal_one_lp_per_direction(libraries, sid):
+    """The support values come from numpy pivots between vertices (`BackwardHull._walk`), a direction
+    answered by a vertex when its dual certificate holds (`BackwardHull._certified`): the forward
+    polygons F_2(j) and F_3(j) equal a fresh LP per direction on the same rows to 1e-7 (never below it:
+    still outer, and never +inf where an LP has an optimum), with fewer LPs than directions and more
+    pivots than LPs in all. Every F_2 is checked: the primal simplex's re-solves end 'Unknown' on a few
+    percent of them, and without the dual fallback those directions were +inf (sound but
     weak; on system 1 it cost the meet its proof of horizon 5)."""
     from formulations.bnb import BackwardHull, SearchGraph
     from paamp_bench.builder import FormulationBuilder
@@ -173,7 +174,7 @@ def test_bnb_support_values_from_reused_vertices_equal_one_lp_per_direction(libr
     lib = libraries[sid]
     x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
     sg = SearchGraph.of(Problem(lib, x0, xf), True)
-    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0}
+    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0, "support_pivots": 0}
     bh = BackwardHull(FormulationBuilder(lib), sg, xf, stats, x0=x0)
     checked, lps, directions = 0, 0, 0
     for k in (2, 3):
@@ -190,7 +191,7 @@ def test_bnb_support_values_from_reused_vertices_equal_one_lp_per_direction(libr
             np.testing.assert_allclose(f, fresh, atol=1e-7, rtol=0, err_msg=f"F_{k}({j})")
             assert np.all(f >= fresh - 1e-9)
             checked += 1
-    assert checked >= 20 and lps < directions / 2
+    assert checked >= 20 and lps < directions / 2 and stats["support_pivots"] > lps
 
 
 @pytest.mark.parametrize("sid", [2, 5])
@@ -208,7 +209,7 @@ def test_bnb_child_filter_keeps_the_plan_and_removes_only_dead_children(librarie
     seq, l = r.sequence, r.l
     sg = SearchGraph.of(Problem(lib, x0, xf), True)
     builder = FormulationBuilder(lib)
-    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0, "child_lps": 0}
+    stats = {"backward_lps": 0, "forward_lps": 0, "meet_lps": 0, "child_lps": 0, "support_pivots": 0}
     bh = BackwardHull(builder, sg, xf, stats, x0=x0)
     model, lp = PrefixModel(builder, x0), SequenceLP(builder)
 
