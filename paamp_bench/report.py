@@ -826,6 +826,7 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     f = family_cells(cells)
     if f.empty:
@@ -847,6 +848,10 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
         ax.set_yscale("log")
         if fam.startswith("library"):
             ax.set_xscale("log")
+            # plain numbers at the family's sizes: the default log labels (3 x 10^1, ...) overlap
+            ax.set_xticks([t for t in (25, 50, 100, 200, 400, 800) if g["size"].min() <= t <= g["size"].max()])
+            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel(fam + (" (log)" if fam.startswith("library") else ""))
         ax.set_ylabel("t_solve (ms, log)")
         ax.set_title(f"{fam}: points are cells, lines medians; hollow = time limit", fontsize=9)
