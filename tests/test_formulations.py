@@ -495,13 +495,17 @@ def test_backend_failure_is_status_error_not_traceback(monkeypatch):
 
 
 def test_milp_time_limit_is_honest(libraries):
-    """A run cut by the time limit says so, and states only the horizons it proved infeasible."""
+    """A run cut by the time limit says so, and states only the horizons it proved infeasible: in a
+    horizon's solve ("infeasible proved for l <= k"), or between two when the budget ran out just
+    after horizon k was proved ("spent before horizon l = k + 1", horizons being swept in order; which
+    of the two happens depends on this machine's speed)."""
     r = get_method("bigm-highs").run(Problem(libraries[1], [0, 0], [np.pi, 0], time_limit=2))
-    assert r.status == "timeout" and "infeasible proved for l <=" in r.message
+    assert r.status == "timeout"
     assert r.sequence == [] and r.l is None
     proved = [h for h in r.per_horizon if h["status"] == "infeasible"]
     assert proved and [h["l"] for h in proved] == list(range(1, len(proved) + 1))
-    assert f"l <= {len(proved)}" in r.message
+    assert f"infeasible proved for l <= {len(proved)}" in r.message \
+        or r.message.endswith(f"spent before horizon l = {len(proved) + 1}"), r.message
 
 
 @pytest.mark.parametrize("name,opts,needle", [("bnb", {"nope": 1}, "unknown bnb option"),
