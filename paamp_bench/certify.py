@@ -369,6 +369,10 @@ def _extremes_by_time(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
     H, G = seg.q_rows(times), seg.qdd_rows(times)
     box = PolytopeLP(A, b)
     qlo, qhi = box.ranges(H)
+    if not (np.all(np.isfinite(qlo)) and np.all(np.isfinite(qhi))):
+        # unbounded (or empty) in q(t_k): no finite range to search; a caller that drops rows (prune_rows)
+        # then keeps the row, as for any failed oracle LP
+        raise ValueError("the polytope is unbounded (or empty) in q at a sample time: no torque range")
     yield_lps = 2 * len(times)  # the range LPs, counted with the first time
     sl = SliceLP(A, b)
     for k in range(len(times)):

@@ -103,3 +103,26 @@ def test_torque_within_answers_as_the_full_range_on_grown_polytopes(libraries, s
             for limit in (worst - 1e-7, worst, worst + 1e-7, s.u_max):
                 assert torque_within(s, A[keep], b[keep], limit) == (worst <= limit)
     assert over > 0  # some dropped rows do break the limit, so both answers are exercised
+
+
+def test_oracle_refuses_an_unbounded_polytope_and_pruning_keeps_the_row():
+    """A polytope unbounded in q(t_k) has no finite torque range: the oracle says so with a ValueError
+    (it failed with a KeyError on a NaN range end), and prune_rows keeps a row whose removal would
+    leave the polytope unbounded, while it still drops a row that is not needed (a loose copy)."""
+    import numpy as np
+    import pytest
+
+    from paamp_bench.certify import torque_within
+    from paamp_bench.iris import prune_rows
+    from paamp_bench.systems import SYSTEMS
+
+    s = SYSTEMS[1]
+    n = s.n
+    # a small box around rest at the bottom (feasible: |u| is about m g l |sin q| + inertia |qdd|, small)
+    A = np.vstack([np.eye(n), -np.eye(n), np.eye(n)[:1]])
+    b = np.concatenate([np.full(n, 0.01), np.full(n, 0.01), [0.5]])  # the last row: q0 <= 0.5, loose
+    assert torque_within(s, A, b, s.u_max)
+    with pytest.raises(ValueError, match="unbounded"):
+        torque_within(s, A[1:-1], b[1:-1], s.u_max)  # no upper bound on q0
+    A2, b2 = prune_rows(s, A, b, np.array([2 * n, 0]), s.u_max)
+    assert len(b2) == 2 * n and np.allclose(A2, A[:2 * n])  # row 0 kept (needed), the loose copy dropped
