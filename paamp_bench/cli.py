@@ -106,7 +106,7 @@ def methods_help() -> str:
 
 
 def cmd_decompose(args) -> int:
-    from .decompose import decompose, library_role, write_library_facts
+    from .decompose import decompose, drop_uncertified, library_role, write_library_facts
     from .library import library_path
 
     role = library_role(args.method)
@@ -132,10 +132,13 @@ def cmd_decompose(args) -> int:
 
     times = _certified_times(lib)
     lib.certificate = library_certificate(lib, times, workers=args.workers, own_rows=times is not None)
+    lib = drop_uncertified(lib)
     lib.save(out)
     facts = write_library_facts(lib)
+    dropped = len(lib.meta.get("uncertified_dropped", {}).get("polytopes", []))
     print(f"system {args.system}: {lib.m} certified polytopes ({args.method}, seed {args.seed}) "
-          f"in {lib.meta['build_seconds']:.1f} s -> {out} (sha256 {lib.sha256[:16]}; facts {facts.name})")
+          f"in {lib.meta['build_seconds']:.1f} s -> {out} (sha256 {lib.sha256[:16]}; facts {facts.name})"
+          + (f"; {dropped} dropped whose certificate did not prove them" if dropped else ""))
     return 0
 
 

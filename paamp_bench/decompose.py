@@ -514,6 +514,26 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
         certificates=np.array([r["polygon_worst"] for r in regions]))
 
 
+def drop_uncertified(library: PolytopeLibrary) -> PolytopeLibrary:
+    """The library without the polytopes its stored certificate does not prove inside W_d (bound > u_max +
+    1e-9, the load check's tolerance): the exact oracle accepted them, but the certificate, the proof a
+    user re-checks on every load, does not (first seen on an n = 4 system: a polytope at u_max to 5e-7).
+    They are dropped, not kept unproved, and meta["uncertified_dropped"] names them with their bounds."""
+    from .certificate import check_certificate
+    from .subsets import select_polytopes
+
+    bound = check_certificate(library.certificate, library.system, library.A, library.b, library.row_start)
+    bad = bound > library.system.u_max + 1e-9
+    if not bad.any():
+        return library
+    if bad.all():
+        raise RuntimeError(f"no polytope of system {library.system.id}'s library is proved by its certificate")
+    kept = select_polytopes(library, np.flatnonzero(~bad))
+    kept.meta["uncertified_dropped"] = {"polytopes": np.flatnonzero(bad).tolist(),
+                                        "bounds": [float(v) for v in bound[bad]]}
+    return kept
+
+
 def _uncut_summary(rows: list[tuple[int, float, float]], points: int) -> dict:
     """The `uncut_audit` facts from (seed index, worst ratio, violating fraction) per uncut polytope."""
     index, worst, violating = (np.array(c) for c in zip(*rows))

@@ -34,26 +34,43 @@ def nested_subset(parent: PolytopeLibrary, size: int) -> PolytopeLibrary:
     """The first `size` polytopes of `parent`, with their certificate lines and the parent's provenance."""
     if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 1 <= size < parent.m:
         raise InputError(f"a nested subset needs 1 <= size < m = {parent.m}, got {size!r}")
+    sub = select_polytopes(parent, np.arange(size))
+    sub.meta.update(subset_of=parent.meta.get("sha256", parent.sha256), subset_size=int(size),
+                    parent_m=int(parent.m), method=f"{parent.meta.get('method', 'library')} (first {size})")
+    return sub
+
+
+def select_polytopes(parent: PolytopeLibrary, keep: np.ndarray) -> PolytopeLibrary:
+    """The polytopes `keep` (increasing indices) of `parent`, in order, with their certificate lines (rows
+    and polytopes renumbered) and the parent's meta without its hashes and m."""
+    keep = np.asarray(keep, dtype=np.int64)
     if parent.certificate is None:
         raise InputError("the parent library has no certificate: load it with verify=True")
-    rows = int(parent.row_start[size])
+    if len(keep) == 0 or np.any(np.diff(keep) <= 0) or keep[0] < 0 or keep[-1] >= parent.m:
+        raise InputError(f"polytopes to keep must be increasing indices in [0, {parent.m}), got {keep.tolist()}")
+    lengths = np.diff(parent.row_start)
+    kept_rows = np.concatenate([np.arange(parent.row_start[i], parent.row_start[i + 1]) for i in keep])
+    new_row = np.full(len(parent.b), -1, dtype=np.int64)
+    new_row[kept_rows] = np.arange(len(kept_rows))
+    new_poly = np.full(parent.m, -1, dtype=np.int64)
+    new_poly[keep] = np.arange(len(keep))
     cert = parent.certificate
-    keep_line = cert.cert_poly < size
-    new_index = np.cumsum(keep_line) - 1
+    keep_line = new_poly[cert.cert_poly] >= 0
+    new_line = np.cumsum(keep_line) - 1
     keep_y = keep_line[cert.cert_y_line]
-    sub_cert = Certificate(cert.cert_poly[keep_line], cert.cert_time[keep_line], cert.cert_normal[keep_line],
-                           cert.cert_offset[keep_line], new_index[cert.cert_y_line[keep_y]].astype(np.int64),
-                           cert.cert_y_row[keep_y], cert.cert_y_val[keep_y])
+    sub_cert = Certificate(new_poly[cert.cert_poly[keep_line]], cert.cert_time[keep_line],
+                           cert.cert_normal[keep_line], cert.cert_offset[keep_line],
+                           new_line[cert.cert_y_line[keep_y]].astype(np.int64),
+                           new_row[cert.cert_y_row[keep_y]].astype(np.int64), cert.cert_y_val[keep_y])
 
-    def first(a):
-        return None if a is None else np.asarray(a)[:size]
+    def pick(a):
+        return None if a is None else np.asarray(a)[keep]
 
     meta = {k: v for k, v in parent.meta.items() if k not in ("sha256", "certificate_sha256", "extras_sha256", "m")}
-    meta.update(subset_of=parent.meta.get("sha256", parent.sha256), subset_size=int(size),
-                parent_m=int(parent.m), method=f"{parent.meta.get('method', 'library')} (first {size})")
-    return replace(parent, A=parent.A[:rows], b=parent.b[:rows], row_start=parent.row_start[:size + 1], meta=meta,
-                   seeds=first(parent.seeds), centres=first(parent.centres), radii=first(parent.radii),
-                   certificates=first(parent.certificates), band_slopes=first(parent.band_slopes), path=None,
+    row_start = np.concatenate([[0], np.cumsum(lengths[keep])]).astype(np.int64)
+    return replace(parent, A=parent.A[kept_rows], b=parent.b[kept_rows], row_start=row_start, meta=meta,
+                   seeds=pick(parent.seeds), centres=pick(parent.centres), radii=pick(parent.radii),
+                   certificates=pick(parent.certificates), band_slopes=pick(parent.band_slopes), path=None,
                    certificate=sub_cert, proven_bounds=None)
 
 

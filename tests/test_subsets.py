@@ -50,3 +50,39 @@ def test_the_committed_family_is_nested_and_matches_its_parent(libraries):
             if previous is not None:
                 assert np.array_equal(previous.A, sub.A[: previous.row_start[-1]])
             previous = sub
+
+
+def test_any_selection_keeps_each_polytope_with_its_own_proof(libraries, tmp_path):
+    """Polytopes 3, 10, 11 and 57 of a parent, in order: each equals the parent's, the renumbered
+    certificate proves each by the parent's bound, and the file saves and loads (its proof re-checked)."""
+    from paamp_bench.subsets import select_polytopes
+
+    parent = libraries[5]
+    keep = np.array([3, 10, 11, 57])
+    sub = select_polytopes(parent, keep)
+    for new, old in enumerate(keep):
+        assert all(np.array_equal(x, y) for x, y in zip(sub.polytope(new), parent.polytope(old)))
+    assert np.allclose(sub.check_soundness(), parent.check_soundness()[keep])
+    assert load_library(sub.save(tmp_path / "pick.npz"), 5).m == 4
+    with pytest.raises(InputError, match="increasing"):
+        select_polytopes(parent, np.array([10, 3]))
+
+
+def test_a_build_drops_the_polytopes_its_certificate_does_not_prove():
+    """With u_max lowered between two polytopes' certified bounds, exactly the polytopes whose bound
+    exceeds it are dropped (and named with their bounds); the rest keep their proof under the new limit.
+    (The `paper` library: its polytopes' bounds spread below u_max; a band library's all touch it.)"""
+    from dataclasses import replace
+
+    from paamp_bench.decompose import drop_uncertified
+
+    parent = nested_subset(load_library(library_path(4, "paper"), 4), 40)
+    bound = parent.check_soundness()
+    limit = float(np.sort(bound)[30])  # ten polytopes above it (ties aside)
+    strict = replace(parent, system=replace(parent.system, u_max=limit), proven_bounds=None)
+    kept = drop_uncertified(strict)
+    dropped = np.flatnonzero(bound > limit + 1e-9)
+    assert kept.meta["uncertified_dropped"]["polytopes"] == dropped.tolist() and len(dropped) >= 5
+    assert np.allclose(kept.meta["uncertified_dropped"]["bounds"], bound[dropped])
+    assert kept.m == parent.m - len(dropped) and np.all(kept.check_soundness() <= limit + 1e-9)
+    assert drop_uncertified(parent) is parent  # nothing to drop at the real u_max
