@@ -28,6 +28,22 @@ first polytopes cover them all, so `ConflictLP.conflict` scans prefixes from x0 
 xf, shortest first, and remembers the ones found feasible (`Memo`): the shortest infeasible one
 is the nogood. A window shrunk from its ends is still one window; a deletion in the middle would
 leave two.
+
+Separating lines (option `separate`). The shortest infeasible prefix (p_0..p_j) has a feasible
+prefix P' = (p_0..p_{j-1}) whose end states form a convex set R (the forward reachable set from x0),
+and the ray says more than "P' + p_j is infeasible". Split its terms at the junction j-1 | j: the rows
+and columns of P' alone give, with y_J the junction rows' multipliers and A_J their coefficients,
+
+    (y_J^T A_J,near) omega_near = d_near^T omega_near - y_near^T A_near omega_near >= L_near - U_near = beta
+
+for every feasible omega of P' (the same bound as Farkas' lemma, on half the LP). On the junction,
+A_J,near omega_near = -A_J,far omega_far, and -A_J,far^T y_J = H0^T a for the next segment's start-state
+map H0, so every state z in R has a . z >= beta. A polytope q whose start-state polygon X_0(S_q) (the
+mode graph's, exact to its refinement tolerance) lies in a . z < beta cannot follow P' from this x0:
+P' + q is a nogood for every such q, learned by the one LP that proved P' + p_j. The bound over the
+polygon is taken at the vertices of the polygon pushed out by POLYGON_SLACK along every edge normal,
+which contains X_0(S_q) whatever the direction a. Suffixes are the mirror image: X_f(S_q) against the
+start states from which the feasible suffix (p_{i+1}..) reaches xf.
 """
 
 from __future__ import annotations
@@ -41,6 +57,10 @@ from paamp_bench.graph import WalkSearch
 from paamp_bench.lp import new_highs, pass_arrays
 
 MARGIN = 1e-4  # relative Farkas margin a nogood needs (1e3 x HiGHS's primal feasibility tolerance)
+# how far a mode-graph polygon is pushed out along its edge normals before a separating line may exclude
+# it: 1e3 x the graph's refinement tolerance (1e-9) and 10 x HiGHS's feasibility tolerance of its
+# support LPs, in state units (rad, rad/s)
+POLYGON_SLACK = 1e-6
 
 
 @dataclass(frozen=True)
@@ -173,6 +193,7 @@ class ConflictLP:
         margin, ys, scale = farkas_terms(model, y)
         if margin < MARGIN:
             return False
+        self.last_proof = (window, model, ys, scale)
         if window.x0 == window.xf:
             return True
         seq = walk[window.first:window.last + 1]
@@ -206,11 +227,99 @@ class ConflictLP:
                 memo.suffix_ok.add(key)
         return None
 
+    def separating_line(self, window: Window, polygons: "PolygonBank") -> np.ndarray | None:
+        """The polytopes q that the last proved window's ray separates from the feasible part beside its
+        junction (module docstring): for a prefix window (0..j), every q with P' + q infeasible from this
+        x0, P' = walk[:j]; for a suffix window (i..l-1), every q with q + walk[i+1:] infeasible to xf.
+        A boolean mask over the library, or None if the window has one segment or no proof is at hand."""
+        last = getattr(self, "last_proof", None)
+        if last is None or last[0] != window or window.last == window.first or window.x0 == window.xf:
+            return None
+        _, model, ys, scale = last
+        n, segments = self.builder.n, window.last - window.first + 1
+        far = segments - 1 if window.x0 else 0  # the segment beyond the junction: p_j, or p_i
+        junction = 2 + 2 * (far - 1) if window.x0 else 2  # the continuity rows between far and its neighbour
+        A = model.A.tocsc()
+        col_far = np.zeros(A.shape[1], dtype=bool)
+        col_far[far * n:(far + 1) * n] = True
+        J = np.zeros(A.shape[0], dtype=bool)
+        J[junction:junction + 2] = True
+        touches_far = np.asarray(abs(A[:, col_far]).sum(axis=1)).ravel() > 0
+        near_rows = ~touches_far & ~J
+        d_near = A[:, ~col_far].T @ np.where(near_rows | J, ys, 0.0)
+        lower = np.minimum(d_near * model.col_lo[~col_far], d_near * model.col_hi[~col_far]).sum()
+        y_near = np.where(near_rows, ys, 0.0)
+        pos, neg = y_near > 0, y_near < 0
+        upper = (y_near[pos] * model.row_hi[pos]).sum() + (y_near[neg] * model.row_lo[neg]).sum()
+        beta = float(lower - upper)  # a . z >= beta on every state the near side reaches at the junction
+        psi = -(A[:, col_far][J].T @ ys[J])  # the same functional, on the far segment's omega
+        seg = self.builder.library.system.segment
+        H = seg.H0 if window.x0 else seg.HT  # the far segment's start (prefix) or end (suffix) state
+        a, *_ = np.linalg.lstsq(H.T, psi, rcond=None)
+        if not np.all(np.isfinite(a)) or np.abs(H.T @ a - psi).max() > 1e-9 * (np.abs(psi).max() + 1.0):
+            return None  # the functional is not one of the state alone: no line in the state plane
+        support = polygons.start_support(a) if window.x0 else polygons.end_support(a)
+        return support < beta - 1e-9 * scale
+
     def generalise(self, walk, w: Window, x0, xf) -> Window:
         """A prefix or suffix window without its boundary rows, if that LP is still proved infeasible (a
         query-independent nogood, one LP); else w."""
         free = Window(w.first, w.last, False, False)
         return free if (w.x0 or w.xf) and self.proved(walk, free, x0, xf) else w
+
+
+def pushed_out(polygon: np.ndarray, slack: float = POLYGON_SLACK) -> np.ndarray:
+    """Vertices of a mode-graph polygon (CCW) with each edge's line moved outward by `slack`: the
+    intersection of the half-planes its refinement confirmed, each widened by slack, so it contains the
+    exact projection. Edges shorter than 1e-12 are dropped (the graph does not confirm them; the lines
+    of their neighbours still bound the set). A segment or a point: its bounding box grown by slack."""
+    P = np.asarray(polygon, dtype=float).reshape(-1, 2)
+    if len(P) >= 3:
+        e = np.roll(P, -1, axis=0) - P
+        keep = np.hypot(e[:, 0], e[:, 1]) >= 1e-12
+        P, e = P[keep], e[keep]
+    if len(P) < 3:
+        lo, hi = P.min(axis=0) - slack, P.max(axis=0) + slack
+        return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    normal = np.column_stack([e[:, 1], -e[:, 0]]) / np.hypot(e[:, 0], e[:, 1])[:, None]  # outward (CCW)
+    offset = (normal * P).sum(axis=1) + slack
+    n_prev, c_prev = np.roll(normal, 1, axis=0), np.roll(offset, 1)  # vertex k joins edges k-1 and k
+    det = n_prev[:, 0] * normal[:, 1] - n_prev[:, 1] * normal[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (c_prev * normal[:, 1] - offset * n_prev[:, 1]) / det
+        y = (n_prev[:, 0] * offset - normal[:, 0] * c_prev) / det
+    return np.column_stack([x, y])  # non-finite where neighbours are parallel: `PolygonBank` never separates it
+
+
+class PolygonBank:
+    """The mode graph's start (X_0) and end (X_f) polygons of every polytope, pushed out by POLYGON_SLACK
+    and stacked, so that one matrix product gives every polytope's support in a direction."""
+
+    def __init__(self, graph) -> None:
+        self.graph = graph
+        self._start = self._stack(graph.X0)
+        self._end = self._stack(graph.Xf)
+
+    @staticmethod
+    def _stack(polygons) -> tuple[np.ndarray, np.ndarray]:
+        pushed = [pushed_out(p) for p in polygons]
+        first = np.concatenate([[0], np.cumsum([len(v) for v in pushed])[:-1]]).astype(int)
+        V = np.vstack(pushed)
+        bounded = np.logical_and.reduceat(np.isfinite(V).all(axis=1), first)
+        return np.where(np.isfinite(V), V, 0.0), first, bounded
+
+    @staticmethod
+    def _support(stack, a: np.ndarray) -> np.ndarray:
+        V, first, bounded = stack
+        return np.where(bounded, np.maximum.reduceat(V @ np.asarray(a, dtype=float), first), np.inf)
+
+    def start_support(self, a) -> np.ndarray:
+        """max over X_0(S_q) of a . z, bounded above for every polytope q."""
+        return self._support(self._start, a)
+
+    def end_support(self, a) -> np.ndarray:
+        """max over X_f(S_q) of a . z, bounded above for every polytope q."""
+        return self._support(self._end, a)
 
 
 @dataclass
@@ -242,6 +351,10 @@ class Nogoods:
     prefix: set = field(default_factory=set)
     suffix: set = field(default_factory=set)
     version: int = 0
+    # separating lines: feasible prefix P' -> the set of q with P' + q infeasible from this x0, and
+    # feasible suffix Q' -> the set of q with q + Q' infeasible to this xf
+    after: dict = field(default_factory=dict)
+    before: dict = field(default_factory=dict)
 
     @classmethod
     def recall(cls, store: dict, x0, xf) -> "Nogoods":
@@ -249,7 +362,9 @@ class Nogoods:
         query on the library), the prefixes learned from this very x0 and the suffixes to this xf.
         The sets are shared with the store, so what this query learns is kept for the next."""
         nogoods = cls(store.setdefault("middle", {}), store.setdefault("prefix", {}).setdefault(_end(x0), set()),
-                      store.setdefault("suffix", {}).setdefault(_end(xf), set()))
+                      store.setdefault("suffix", {}).setdefault(_end(xf), set()),
+                      after=store.setdefault("after", {}).setdefault(_end(x0), {}),
+                      before=store.setdefault("before", {}).setdefault(_end(xf), {}))
         for kind, z in (("prefix", x0), ("suffix", xf)):
             bank = store.get(f"{kind}_certificates")
             if bank is not None:
@@ -276,16 +391,38 @@ class Nogoods:
         self.version += 1
         return kind, seq
 
+    def separate(self, kind: str, sequence, mask: np.ndarray) -> int:
+        """Learn a separating line: with kind "after", sequence + q is infeasible for every q in mask
+        (from this x0); with "before", q + sequence (to this xf). Returns how many q are new."""
+        table = self.after if kind == "after" else self.before
+        seq = tuple(int(p) for p in sequence)
+        old = table.get(seq, frozenset())
+        merged = old | frozenset(int(q) for q in np.flatnonzero(mask))
+        if len(merged) > len(old):
+            table[seq] = merged
+            self.version += 1
+        return len(merged) - len(old)
+
     def count(self) -> int:
         return sum(len(v) for v in self.middle.values()) + len(self.prefix) + len(self.suffix)
 
     def ends_at(self, walk, end: int) -> bool:
         """Whether a middle nogood ends at position `end` of walk, or a prefix nogood is walk[:end+1]."""
-        if tuple(walk[:end + 1]) in self.prefix:
+        return self.closes(tuple(int(p) for p in walk[:end]), int(walk[end]))
+
+    def closes(self, head: tuple, v: int, line=False) -> bool:
+        """Whether head + (v,) ends in a nogood: it is a prefix nogood, a separating line after head rules
+        v out, or a middle nogood ends it. `line`: the line after head if the caller has looked it up."""
+        walk = head + (v,)
+        if walk in self.prefix:
             return True
-        for seq in self.middle.get(walk[end], ()):
+        if line is False:
+            line = self.after.get(head) if head else None
+        if line is not None and v in line:
+            return True
+        for seq in self.middle.get(v, ()):
             k = len(seq)
-            if k <= end + 1 and tuple(walk[end + 1 - k:end + 1]) == seq:
+            if k <= len(walk) and walk[-k:] == seq:
                 return True
         return False
 
@@ -294,7 +431,15 @@ class Nogoods:
         walk = [int(p) for p in walk]
         if any(self.ends_at(walk, e) for e in range(len(walk))):
             return True
-        return complete and any(tuple(walk[-len(s):]) == s for s in self.suffix if len(s) <= len(walk))
+        if not complete:
+            return False
+        if any(tuple(walk[-len(s):]) == s for s in self.suffix if len(s) <= len(walk)):
+            return True
+        for i in range(len(walk) - 1):
+            line = self.before.get(tuple(walk[i + 1:]))
+            if line is not None and walk[i] in line:
+                return True
+        return False
 
 
 @dataclass
@@ -306,21 +451,44 @@ class PrunedWalkSearch(WalkSearch):
 
     nogoods: Nogoods = field(default_factory=Nogoods)
     _version: list = field(default_factory=list)  # the nogoods' version when each node was pushed
+    # what the children of one parent share, looked up once per (parent, nogoods version): a popped
+    # walk pushes all its successors in a row
+    _parent: tuple = (None, -1)
+    _head: tuple = ()
+    _head_blocked: bool = False
+    _line: object = None
 
     def _push(self, g: float, v: int, length: int, parent: int, complete: bool = False) -> None:
-        if not complete and self.nogoods.version:
-            walk = (self.walk(parent) if parent >= 0 else []) + [int(v)]
-            fresh = parent >= 0 and self._version[parent] == self.nogoods.version
-            if self.nogoods.ends_at(walk, len(walk) - 1) if fresh else self.nogoods.blocks(walk, False):
+        ng = self.nogoods
+        if not complete and ng.version:
+            if self._parent != (parent, ng.version):
+                self._look_at(parent)
+            if self._head_blocked or ng.closes(self._head, int(v), self._line):
                 self.stats["pruned"] = self.stats.get("pruned", 0) + 1
                 return
         super()._push(g, v, length, parent, complete)
-        self._version.append(self.nogoods.version)
+        self._version.append(ng.version)
+
+    def _look_at(self, parent: int) -> None:
+        """The parent's walk, whether a nogood learned since it was pushed blocks it, and its line."""
+        ng = self.nogoods
+        self._parent = (parent, ng.version)
+        self._head = tuple(self.walk(parent)) if parent >= 0 else ()
+        fresh = parent < 0 or self._version[parent] == ng.version  # checked at this version when pushed
+        self._head_blocked = not fresh and ng.blocks(list(self._head), False)
+        self._line = ng.after.get(self._head) if self._head else None
 
 
 class ConflictLearning:
     """What a formulation needs to learn from its infeasible sequence LPs (sts; a formulation that mixes
     this in has this module in its code identity): one `ConflictLP` per compiled library, reused."""
+
+    def polygon_bank(self, graph) -> PolygonBank:
+        """The mode graph's pushed-out polygons, stacked once per graph (part of the graph's build)."""
+        cache = self.__dict__.setdefault("_polygon_banks", {})
+        if cache.get(id(graph)) is None or cache[id(graph)].graph is not graph:
+            cache[id(graph)] = PolygonBank(graph)
+        return cache[id(graph)]
 
     def conflict_lp(self, builder) -> ConflictLP:
         cache = self.__dict__.setdefault("_conflict_lps", {})

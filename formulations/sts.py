@@ -19,7 +19,10 @@ and never generate or check a walk that contains one; the first admissible walk
 in cost order is the same with or without it, since only walks proved
 infeasible are skipped; off by default because its conflict LPs cost more than
 the candidates it saves on most queries here, README "What the tables say"),
-generalise (False: try each learned prefix or suffix without its boundary).
+generalise (False: try each learned prefix or suffix without its boundary),
+separate (False: from each learned prefix (suffix) nogood's ray also the line that separates the
+feasible part beside the conflict's junction from every polytope whose start (end) polygon lies beyond
+it, so one conflict LP rules out P' + q for all those q; `conflicts.py`).
 With a planner's memory (`Problem.memory`, `paamp_bench.planner`) the nogoods and the windows found
 feasible are kept across queries: middle nogoods for every query, prefix facts for the same x0,
 suffix facts for the same xf; `nogoods` counts those learned in this query, `nogoods_recalled` those
@@ -62,6 +65,8 @@ class SequenceThenSolve(ConflictLearning, Formulation):
                                       "that contain one"),
         Option("generalise", "bool", False, "try each learned prefix or suffix without its boundary rows "
                                             "(one LP; a nogood for every query if it holds)"),
+        Option("separate", "bool", False, "learn from each prefix (suffix) conflict's ray the line that rules out "
+                                          "every next (previous) polytope whose polygon lies beyond it"),
     )
 
     def __init__(self) -> None:
@@ -72,6 +77,9 @@ class SequenceThenSolve(ConflictLearning, Formulation):
     def check_options(cls, opts: dict) -> None:
         if opts["lmax"] < opts["lmin"]:
             raise InputError(f"sts option lmax ({opts['lmax']:g}) must be >= lmin ({opts['lmin']:g})")
+        for rule in ("generalise", "separate"):
+            if opts[rule] and not opts["learn"]:
+                raise InputError(f"sts option {rule} refines learned nogoods: it needs learn=True")
 
     def solve(self, problem: Problem) -> "Result":  # noqa: F821
         opts = self.resolve_options(problem.options)
@@ -86,6 +94,7 @@ class SequenceThenSolve(ConflictLearning, Formulation):
             lps[key] = SequenceLP(builder, opts["presolve"])
         lp = lps[key]
         lp_count0 = lp.count
+        polygons = self.polygon_bank(graph) if opts["separate"] else None  # the graph's, stacked once
         t_build = build.ms
         x0, xf = problem.x0, problem.xf
 
@@ -123,7 +132,7 @@ class SequenceThenSolve(ConflictLearning, Formulation):
         t_init = init.ms - t_recall
 
         clock = Stopwatch()
-        k = skipped = 0
+        k = skipped = separated = lines = 0
         status, walk, omegas, message = "not_found", [], None, ""
         limit = problem.max_candidates
         for walk_candidate, _cost in search:
@@ -142,6 +151,13 @@ class SequenceThenSolve(ConflictLearning, Formulation):
                 found = conflicts.conflict(walk_candidate, x0, xf, memo)
                 if found is not None:
                     window, certificate = found
+                    if polygons is not None:
+                        mask = conflicts.separating_line(window, polygons)
+                        if mask is not None:
+                            side = ("after", walk_candidate[:window.last]) if window.x0 else \
+                                ("before", walk_candidate[window.first + 1:])
+                            new = nogoods.separate(*side, mask)
+                            separated, lines = separated + new, lines + bool(new)
                     if opts["generalise"]:
                         window = conflicts.generalise(walk_candidate, window, x0, xf)
                     nogoods.add(walk_candidate, window)
@@ -168,7 +184,8 @@ class SequenceThenSolve(ConflictLearning, Formulation):
                          nogoods_recalled=known,
                          nogoods_middle=sum(len(v) for v in nogoods.middle.values()),
                          nogoods_prefix=len(nogoods.prefix), nogoods_suffix=len(nogoods.suffix),
-                         nogood_length_max=max((len(q) for v in nogoods.middle.values() for q in v), default=0))
+                         nogood_length_max=max((len(q) for v in nogoods.middle.values() for q in v), default=0),
+                         separating_lines=lines, separated=separated)
         res = self.base_result(problem, status, settings, k=k, t_solve_ms=t_solve, t_init_ms=t_init,
                                t_build_ms=t_build, lps=n_lps, message=message)
         res.model_size = {"edges_kept": fit["kept"], "edges_total": fit["total"], "starts": int(len(starts)),

@@ -439,7 +439,9 @@ def test_slice_lp_fallback_agrees_with_the_warm_solver():
 
 def test_committed_ellipsoid_band_polytopes_rebuild_from_their_seeds():
     """Determinism against the committed file: the first two regions of system 7's library (free-fall
-    seeds, `certified-band` start, then pruning) are rebuilt exactly from their stored seeds."""
+    seeds, `certified-band` start, then pruning) are rebuilt from their stored seeds, row for row, to
+    rounding: OpenBLAS picks its kernels by CPU, so another CPU than the one that built the file changes
+    the last bits (5e-15 in A, 8e-14 in b seen on an AMD EPYC against the committed file)."""
     from dataclasses import replace
 
     from paamp_bench.iris import BandSettings, band_region
@@ -451,4 +453,6 @@ def test_committed_ellipsoid_band_polytopes_rebuild_from_their_seeds():
     for i in range(2):
         r = band_region(lib.system, lib.seeds[i], settings)
         A, b = lib.polytope(i)
-        assert np.array_equal(r["A"], A) and np.array_equal(r["b"], b)
+        assert r["A"].shape == A.shape and r["b"].shape == b.shape
+        np.testing.assert_allclose(r["A"], A, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r["b"], b, rtol=0, atol=1e-12 * max(1.0, np.abs(b).max()))
