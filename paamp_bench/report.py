@@ -315,14 +315,14 @@ def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def table_sts_learning(cells: pd.DataFrame) -> pd.DataFrame:
-    """sts with conflict learning (`learn`, and `generalise` beside it) against the same cell without it,
+    """sts with conflict learning (`learn`, and `generalise` or `separate` beside it) against the same cell without it,
     same library, query and l_max: LP-checked candidates k, every LP solved (conflict LPs included),
     t_solve, nogoods learned, walks pruned at extension and complete candidates skipped."""
     c = _default(cells)
     sts = c[(c.method == "sts") & ~c.precondition]
     # astype(bool): on no rows, map gives an object Series, which pandas would take as column labels
     learn = sts.options.map(lambda o: bool(o.get("learn"))).astype(bool)
-    general = sts.options.map(lambda o: bool(o.get("generalise"))).astype(bool)
+    rules_of = sts.options.map(lambda o: ",".join(["learn"] + [r for r in ("generalise", "separate") if o.get(r)]))
     rows = []
     for _, on in sts[learn].sort_values(["system", "lmax", "variant_label"]).iterrows():
         off = sts[(sts.system == on.system) & (sts.lmax == on.lmax) & ~learn]
@@ -330,14 +330,15 @@ def table_sts_learning(cells: pd.DataFrame) -> pd.DataFrame:
             continue
         off = off.iloc[0]
         st = on.settings.get("search_stats", {}) if isinstance(on.settings, dict) else {}
-        rows.append({"W #": int(on.system), "l_max": _fmt(on.lmax, 0), "rules": "learn" + (",generalise" if general[on.name] else ""),
+        rows.append({"W #": int(on.system), "l_max": _fmt(on.lmax, 0), "rules": rules_of[on.name],
                      "status": on.status, "same plan": "yes" if on.sequence == off.sequence else "no",
                      "k off": _fmt(off.k, 0), "k on": _fmt(on.k, 0), "LPs off": _fmt(off.lps, 0),
                      "LPs on": _fmt(on.lps, 0), "LPs off/on": _fmt(off.lps / on.lps, 2) if on.lps else "",
                      "t_solve off (ms)": _time(off), "t_solve on (ms)": _time(on),
                      "t off/on": _fmt(off.t_eff_ms / on.t_eff_ms, 2) if on.t_eff_ms else "",
                      "nogoods": st.get("nogoods", ""), "middle": st.get("nogoods_middle", ""),
-                     "walks pruned": st.get("walks_pruned", ""), "candidates skipped": st.get("candidates_skipped", "")})
+                     "walks pruned": st.get("walks_pruned", ""), "candidates skipped": st.get("candidates_skipped", ""),
+                     "lines": st.get("separating_lines", ""), "pairs ruled out": st.get("separated", "")})
     return pd.DataFrame(rows)
 
 
@@ -606,7 +607,9 @@ SECTIONS = (
      "`learn`: a nogood from each infeasible candidate (its shortest infeasible prefix from x0, else suffix to "
      "xf, each proved by its own LP's Farkas ray with a margin of 1e-4; `formulations/conflicts.py`), and no walk "
      "containing one is generated or checked; `generalise`: each also tried without its boundary rows (a nogood "
-     "for every query). k counts LP-checked candidates as the paper's k does; `LPs` counts every LP solved, the "
+     "for every query); `separate`: from each prefix (suffix) conflict's ray also the line at its junction that rules "
+     "out every next (previous) polytope whose start (end) polygon lies beyond it (`lines` learned, `pairs ruled "
+     "out`: prefix-polytope pairs they exclude). k counts LP-checked candidates as the paper's k does; `LPs` counts every LP solved, the "
      "conflict LPs included. `same plan`: the first admissible walk is the same, as it must be."),
     ("query_sets", "The query sets: every configuration over every query, ranked within its track",
      "Cold cells only (each query alone on a fresh planner), the eight systems' committed query sets together "

@@ -134,3 +134,91 @@ def test_pruned_search_yields_the_unblocked_walks_in_order(lib3):
         if len(got) == len(expect):
             break
     assert got == expect and pruned.stats["pruned"] > 0
+
+
+def test_pushed_out_polygon_contains_the_slack_disc():
+    """The pushed-out polygon contains P + a disc of radius slack: its support exceeds P's by at least
+    slack |a| in every direction, and by at most slack / sin(half the smallest angle) |a| (a square: by
+    sqrt(2) slack at most); a segment and a point get their box grown by slack."""
+    from formulations.conflicts import pushed_out
+
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    rng = np.random.default_rng(5)
+    for polygon in (square, square[:2], square[:1]):
+        V = pushed_out(polygon, 0.01)
+        for a in rng.normal(size=(50, 2)):
+            grow = (V @ a).max() - (polygon @ a).max()
+            assert grow >= 0.01 * np.linalg.norm(a) - 1e-12
+            assert grow <= 0.01 * np.sqrt(2) * np.linalg.norm(a) + 1e-12
+    tiny_edge = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0 - 1e-14, 1.0], [0.0, 1.0]])
+    assert np.isfinite(pushed_out(tiny_edge, 0.01)).all()  # the unconfirmed edge is dropped
+
+
+def test_separated_pairs_are_infeasible_and_the_plan_is_kept(lib3):
+    """sts with `separate` returns the plan sts finds without learning, checks no more candidates than
+    `learn` alone, and every (prefix, polytope) pair a separating line rules out is infeasible from x0
+    by an independent LP (scipy), as is every (polytope, suffix) pair to xf."""
+    from paamp_bench.planner import Planner
+
+    planner = Planner(lib3, "sts", {"lmax": 9, "learn": True, "separate": True})
+    on = planner.plan(X0, XF)
+    off = get_method("sts").run(Problem(lib3, X0, XF, options={"lmax": 9}))
+    learn = get_method("sts").run(Problem(lib3, X0, XF, options={"lmax": 9, "learn": True}))
+    assert on.status == off.status == "solved" and on.sequence == off.sequence
+    assert on.k <= learn.k
+    stats = on.settings["search_stats"]
+    assert stats["separating_lines"] >= 1 and stats["separated"] >= stats["separating_lines"]
+    builder = FormulationBuilder(lib3)
+    store, checked = planner.memory["sts"], 0
+    for kind in ("after", "before"):
+        for end, table in store[kind].items():
+            for seq, ruled_out in table.items():
+                for q in sorted(ruled_out)[::7]:
+                    walk = list(seq) + [q] if kind == "after" else [q] + list(seq)
+                    model = builder.sequence_lp(walk, end if kind == "after" else X0,
+                                                None if kind == "after" else np.array(end))
+                    if kind == "before":
+                        model.row_lo[:2], model.row_hi[:2] = -np.inf, np.inf  # any start state
+                    assert not _feasible_by_scipy(model), (kind, walk)
+                    checked += 1
+    assert checked >= 10
+
+
+def test_pruned_search_with_lines_yields_the_unblocked_walks_in_order(lib3):
+    """With separating lines given up front (after a prefix, before a suffix), the pruned search yields
+    the plain search's walks that no line rules out, in the same order."""
+    graph = Problem(lib3, X0, XF).graph
+    edges, costs, _ = graph.edge_costs(9.0, 1.0, 2.0, True, "root")
+    succ = [[] for _ in range(graph.m)]
+    for (i, j), c in zip(edges, costs):
+        succ[i].append((int(j), float(c)))
+    args = (succ, graph.starts(X0), graph.goals(XF), 1.0, 8)
+    plain = [w for w, _ in zip((w for w, _ in WalkSearch(*args)), range(400))]
+    ng = Nogoods()
+    rng = np.random.default_rng(2)
+    for w in [w for w in plain if len(w) >= 3][:60:5]:
+        mask = rng.random(graph.m) < 0.3
+        mask[w[1]] = True
+        ng.separate("after", w[:1], mask)
+        ng.separate("before", w[-1:], rng.random(graph.m) < 0.2)
+    expect = [w for w in plain if not ng.blocks(w, True)]
+    assert 0 < len(expect) < len(plain)
+    pruned = PrunedWalkSearch(*args, nogoods=ng)
+    got = []
+    for w, _ in pruned:
+        if ng.blocks(w, True):
+            continue
+        got.append(w)
+        if len(got) == len(expect):
+            break
+    assert got == expect and pruned.stats["pruned"] > 0
+
+
+def test_rules_need_learning():
+    """generalise and separate refine learned nogoods: asking for them without learn is refused."""
+    from paamp_bench.errors import InputError
+
+    sts = get_method("sts")
+    for rule in ("generalise", "separate"):
+        with pytest.raises(InputError, match="needs learn=True"):
+            sts.resolve_options({rule: True})
