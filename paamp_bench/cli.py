@@ -128,10 +128,8 @@ def cmd_decompose(args) -> int:
         raise InputError(f"--out {out}: exists (a committed library?); pass --force to replace it")
     lib = decompose(args.system, args.method, args.seed, workers=args.workers, progress=None,
                     max_polytopes=args.max_polytopes, coverage_target=args.coverage_target)
-    from .certify import library_certificate
-
     times = _certified_times(lib)
-    lib.certificate = library_certificate(lib, times, workers=args.workers, own_rows=times is not None)
+    lib.certificate, lib.meta["certificate_seconds"] = _timed_certificate(lib, times, args.workers)
     lib = drop_uncertified(lib)
     lib.save(out)
     facts = write_library_facts(lib)
@@ -158,20 +156,47 @@ def _certified_times(lib):
     return None if times is None else np.asarray(times, dtype=float)
 
 
-def cmd_certify(args) -> int:
+def _timed_certificate(lib, times, workers):
+    """The library's certificate (`certify.library_certificate`) and the wall seconds its derivation took:
+    part of what a library costs to build, stored apart from `build_seconds` (the decomposition)."""
+    import time
+
     from .certify import library_certificate
-    from .library import default_library_path, load_library
+
+    t0 = time.perf_counter()
+    certificate = library_certificate(lib, times, workers=workers, own_rows=times is not None)
+    return certificate, round(time.perf_counter() - t0, 3)
+
+
+def cmd_certify(args) -> int:
+    from .library import default_library_path, load_library, read_facts, write_facts
 
     path = Path(args.library) if args.library else default_library_path(args.system)
-    lib = load_library(path, args.system, verify=False)
+    lib = load_library(path, args.system, verify=args.time_only)
     times = _certified_times(lib)
-    lib.certificate = library_certificate(lib, times, workers=args.workers, own_rows=times is not None)
-    lib.save(path)  # save re-checks it; A, b and row_start (the library's sha256) are unchanged
+    stored = lib.certificate
+    lib.certificate, seconds = _timed_certificate(lib, times, args.workers)
+    if args.time_only:
+        # the derivation is timed and checked, the stored certificate kept: the library file is not rewritten
+        from .certificate import check_certificate
+
+        derived = check_certificate(lib.certificate, lib.system, lib.A, lib.b, lib.row_start)
+        lib.certificate = stored
+        if derived.max() > lib.system.u_max + 1e-9:
+            raise InputError(f"{path}: the derived certificate proves only max |u| = {derived.max():.9g} > "
+                             f"u_max = {lib.system.u_max}")
+    else:
+        lib.meta["certificate_seconds"] = seconds
+        lib.save(path)  # save re-checks it; A, b and row_start (the library's sha256) are unchanged
+    facts = read_facts(path)
+    if facts is not None:
+        write_facts(lib, dict(facts, certificate_seconds=seconds))
     bound = lib.proven_bounds
     times = len(set(lib.certificate.cert_time.tolist()))
     print(f"{path}: {lib.m} polytopes certified at {times} times "
-          f"({len(lib.certificate.cert_offset)} lines, {len(lib.certificate.cert_y_val)} multipliers); "
-          f"proved max |u| = {bound.max():.9g} <= u_max = {lib.system.u_max}")
+          f"({len(lib.certificate.cert_offset)} lines, {len(lib.certificate.cert_y_val)} multipliers) "
+          f"in {seconds:.1f} s; proved max |u| = {bound.max():.9g} <= u_max = {lib.system.u_max}"
+          + ("; library file kept as it was" if args.time_only else ""))
     return 0
 
 
@@ -507,6 +532,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--system", type=int, required=True, help="Table-I system, 1-8")
     s.add_argument("--library", help="library .npz, rewritten in place (default: results/libraries/system-K.npz)")
     s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    s.add_argument("--time-only", action="store_true",
+                   help="derive and check the certificate and store its wall time in the facts file "
+                        "(certificate_seconds), but keep the library file as it is")
 
     s = command("library-stats", "statistics of a library: size, rows, coverage of W_d, boundary sets",
                 cmd_library_stats)

@@ -593,6 +593,9 @@ def write_library_facts(library: PolytopeLibrary, samples: int = 100_000, audit:
         write_reference(library.system)
     facts["coverage"] = coverage(library, load_reference(library.system))
     old = read_facts(library.path) if library.path else None
+    seconds = library.meta.get("certificate_seconds", (old or {}).get("certificate_seconds"))
+    if seconds is not None:  # the certificate's derivation, timed by `decompose` or `certify --time-only`
+        facts["certificate_seconds"] = seconds
     if audit:
         facts["torque_audit"] = torque_audit(library)
     elif old and "torque_audit" in old:

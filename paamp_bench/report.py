@@ -259,7 +259,7 @@ def table_horizons(cells: pd.DataFrame) -> pd.DataFrame:
 
 def table_decompositions(cells: pd.DataFrame) -> pd.DataFrame:
     """Per system and library role: the library's stored facts (size, rows, coverage, proved and exact
-    torque bounds, build time) beside what it gives on the same query: sts (l_max 9) and bnb's proved
+    torque bounds, build time, and apart from it the certificate's derivation) beside what it gives on the same query: sts (l_max 9) and bnb's proved
     minimal horizon, and the direct-search horizon found without any library."""
     rows = []
     sel = cells[((cells.method == "sts") & (cells.variant_label == "default"))
@@ -277,6 +277,7 @@ def table_decompositions(cells: pd.DataFrame) -> pd.DataFrame:
                "exact max |u|/u_max, dense": _fmt(audit.get("exact_dense_worst_ratio"), 4),
                "proved max |u|/u_max, all t": _fmt(f.get("continuous_bound", {}).get("proved_max_ratio"), 4),
                "build (s)": _fmt(st.get("build_seconds"), 0),
+               "certificate (s)": _fmt(f["certificate_seconds"], 0) if "certificate_seconds" in f else "not timed",
                "direct-search l": ((read_direct(int(sid)) or {}).get("scale_1") or {}).get("l", "")}
         for _, r in grp.iterrows():
             tag = r.method
@@ -678,7 +679,9 @@ SECTIONS = (
      "margins that prove it for every t. Coverage is of the held-out reference sample; `proved` is the stored "
      "certificate at the samples, `all t` what it proves for every t in [0, T] (docs/formats.md, "
      "\"Between the certified times\"), `exact ... dense` the oracle's true max at 51 times per segment; "
-     "the direct-search l is found on W_d without any library."),
+     "the direct-search l is found on W_d without any library. `build (s)` is the decomposition's wall time; "
+     "`certificate (s)` the derivation of its soundness certificate after it, on the same 2 workers (timed by "
+     "`decompose`, or for a library built before that by `certify --time-only`); a library's build costs both."),
 )
 
 

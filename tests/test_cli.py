@@ -89,3 +89,23 @@ def test_bad_input_one_line_exit_2(args, needle, capsys):
     assert code == 2
     assert needle in err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_certify_time_only_times_the_derivation_and_keeps_the_file(tmp_path):
+    """`certify --time-only` derives and checks a library's certificate, stores the wall time in the
+    facts file (certificate_seconds, the other facts kept) and leaves the library file byte for byte."""
+    import shutil
+
+    from paamp_bench.library import library_path, read_facts
+
+    src = library_path(8, "first-25")
+    lib = tmp_path / src.name
+    shutil.copy(src, lib)
+    shutil.copy(src.with_name(src.name.replace(".npz", ".facts.json")), tmp_path)
+    before, facts_before = lib.read_bytes(), read_facts(lib)
+    assert facts_before is not None and "certificate_seconds" not in facts_before
+    assert main(["certify", "--system", "8", "--library", str(lib), "--time-only", "--workers", "1"]) == 0
+    assert lib.read_bytes() == before
+    facts = read_facts(lib)
+    assert facts["certificate_seconds"] > 0
+    assert {k: v for k, v in facts.items() if k != "certificate_seconds"} == facts_before
