@@ -61,6 +61,16 @@ def lib3():
     return load_library(default_library_path(3), 3)
 
 
+def _search_args(lib):
+    """The mode graph and WalkSearch's arguments for the swing-up at l_max 9, walks of at most 8."""
+    graph = Problem(lib, X0, XF).graph
+    edges, costs, _ = graph.edge_costs(9.0, 1.0, 2.0, True, "root")
+    succ = [[] for _ in range(graph.m)]
+    for (i, j), c in zip(edges, costs):
+        succ[i].append((int(j), float(c)))
+    return graph, (succ, graph.starts(X0), graph.goals(XF), 1.0, 8)
+
+
 def test_learning_keeps_the_answer_and_checks_fewer_candidates(lib3):
     """sts with and without learning returns the same first admissible walk (only walks proved
     infeasible are skipped) and checks no more candidates with it; every nogood it learned is
@@ -113,18 +123,20 @@ def test_every_learned_nogood_is_infeasible(lib3):
 def test_pruned_search_yields_the_unblocked_walks_in_order(lib3):
     """With nogoods given up front, the pruned search yields exactly the plain search's walks that
     contain none of them, in the same order (pruning at extension time loses no other walk)."""
-    graph = Problem(lib3, X0, XF).graph
-    edges, costs, _ = graph.edge_costs(9.0, 1.0, 2.0, True, "root")
-    succ = [[] for _ in range(graph.m)]
-    for (i, j), c in zip(edges, costs):
-        succ[i].append((int(j), float(c)))
-    args = (succ, graph.starts(X0), graph.goals(XF), 1.0, 8)
+    graph, args = _search_args(lib3)
     plain = [w for w, _ in zip((w for w, _ in WalkSearch(*args)), range(400))]
     ng = Nogoods()
     for w in [w for w in plain if len(w) >= 3][:40:7]:  # substrings of early walks as middle nogoods
         ng.add(w, Window(1, 2, False, False))
     ng.add(plain[3], Window(0, 0, True, False))
+    _check_pruned_search(args, plain, ng)
+
+
+def _check_pruned_search(args, plain, ng):
+    """The pruned search under nogoods `ng` yields the walks of `plain` (the plain search's first ones)
+    that no nogood blocks, in order, and prunes something at extension time."""
     expect = [w for w in plain if not ng.blocks(w, True)]
+    assert 0 < len(expect) < len(plain)
     pruned = PrunedWalkSearch(*args, nogoods=ng)
     got = []
     for w, _ in pruned:
@@ -187,12 +199,7 @@ def test_separated_pairs_are_infeasible_and_the_plan_is_kept(lib3):
 def test_pruned_search_with_lines_yields_the_unblocked_walks_in_order(lib3):
     """With separating lines given up front (after a prefix, before a suffix), the pruned search yields
     the plain search's walks that no line rules out, in the same order."""
-    graph = Problem(lib3, X0, XF).graph
-    edges, costs, _ = graph.edge_costs(9.0, 1.0, 2.0, True, "root")
-    succ = [[] for _ in range(graph.m)]
-    for (i, j), c in zip(edges, costs):
-        succ[i].append((int(j), float(c)))
-    args = (succ, graph.starts(X0), graph.goals(XF), 1.0, 8)
+    graph, args = _search_args(lib3)
     plain = [w for w, _ in zip((w for w, _ in WalkSearch(*args)), range(400))]
     ng = Nogoods()
     rng = np.random.default_rng(2)
@@ -201,17 +208,7 @@ def test_pruned_search_with_lines_yields_the_unblocked_walks_in_order(lib3):
         mask[w[1]] = True
         ng.separate("after", w[:1], mask)
         ng.separate("before", w[-1:], rng.random(graph.m) < 0.2)
-    expect = [w for w in plain if not ng.blocks(w, True)]
-    assert 0 < len(expect) < len(plain)
-    pruned = PrunedWalkSearch(*args, nogoods=ng)
-    got = []
-    for w, _ in pruned:
-        if ng.blocks(w, True):
-            continue
-        got.append(w)
-        if len(got) == len(expect):
-            break
-    assert got == expect and pruned.stats["pruned"] > 0
+    _check_pruned_search(args, plain, ng)
 
 
 def test_rules_need_learning():
