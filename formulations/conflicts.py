@@ -29,21 +29,25 @@ xf, shortest first, and remembers the ones found feasible (`Memo`): the shortest
 is the nogood. A window shrunk from its ends is still one window; a deletion in the middle would
 leave two.
 
-Separating lines (option `separate`). The shortest infeasible prefix (p_0..p_j) has a feasible
-prefix P' = (p_0..p_{j-1}) whose end states form a convex set R (the forward reachable set from x0),
-and the ray says more than "P' + p_j is infeasible". Split its terms at the junction j-1 | j: the rows
-and columns of P' alone give, with y_J the junction rows' multipliers and A_J their coefficients,
+Separating lines (option `separate`). Any multipliers y of a sequence LP say more than "this walk is
+infeasible". Split their terms at a junction s | s+1: the rows and columns of P' = (p_0..p_s) alone
+(its x0 rows, polytope rows and inner continuity rows) give, with y_J the junction rows' multipliers
+and A_J their coefficients,
 
     (y_J^T A_J,near) omega_near = d_near^T omega_near - y_near^T A_near omega_near >= L_near - U_near = beta
 
-for every feasible omega of P' (the same bound as Farkas' lemma, on half the LP). On the junction,
+for every feasible omega of P' (the same bound as Farkas' lemma, on one side of the LP). Every row that
+touches P''s columns is on that side or in J, so d_near is d = A^T y on those columns, and beta is a
+running sum of per-segment terms: one ray gives the bounds of every junction at once. On the junction,
 A_J,near omega_near = -A_J,far omega_far, and -A_J,far^T y_J = H0^T a for the next segment's start-state
-map H0, so every state z in R has a . z >= beta. A polytope q whose start-state polygon X_0(S_q) (the
-mode graph's, exact to its refinement tolerance) lies in a . z < beta cannot follow P' from this x0:
-P' + q is a nogood for every such q, learned by the one LP that proved P' + p_j. The bound over the
-polygon is taken at the vertices of the polygon pushed out by POLYGON_SLACK along every edge normal,
-which contains X_0(S_q) whatever the direction a. Suffixes are the mirror image: X_f(S_q) against the
-start states from which the feasible suffix (p_{i+1}..) reaches xf.
+map H0, so every state z that P' reaches from x0 has a . z >= beta. A polytope q whose start-state
+polygon X_0(S_q) (the mode graph's, exact to its refinement tolerance) lies in a . z < beta cannot
+follow P' from this x0: P' + q is a nogood for every such q. The bound over the polygon is taken at the
+vertices of the polygon pushed out by POLYGON_SLACK along every edge normal, which contains X_0(S_q)
+whatever the direction a. Suffixes are the mirror image: X_f(S_q) against the start states from which
+(p_{s+1}..) reaches xf. The lines come from the ray HiGHS returns for each infeasible candidate (no LP
+of their own) and, with `learn`, from each conflict window's ray at its inner junction. They hold for
+any y; a ray that proves the walk infeasible makes them cut where it matters.
 """
 
 from __future__ import annotations
@@ -73,6 +77,13 @@ class Window:
     xf: bool
 
 
+def transpose_times(A, y: np.ndarray) -> np.ndarray:
+    """A^T y for a CSR matrix A, in numpy alone (scipy's sparse product costs about 0.1 ms of call overhead
+    on these LPs, more than the product)."""
+    weights = A.data * np.repeat(y, np.diff(A.indptr))
+    return np.bincount(A.indices, weights=weights, minlength=A.shape[1])
+
+
 def farkas_terms(model, y: np.ndarray) -> tuple[float, np.ndarray | None, float]:
     """For the sign of the dual ray y that proves most on the LP `model` (rows row_lo <= A x <= row_hi,
     bounds col_lo <= x <= col_hi): (margin, ys, scale) with margin = (L - U) / scale,
@@ -85,7 +96,7 @@ def farkas_terms(model, y: np.ndarray) -> tuple[float, np.ndarray | None, float]
         ys = sign * np.asarray(y, dtype=float)
         ys = np.where(np.isinf(model.row_lo) & (ys < 0), 0.0, ys)
         ys = np.where(np.isinf(model.row_hi) & (ys > 0), 0.0, ys)
-        d = model.A.T @ ys
+        d = transpose_times(model.A, ys)
         upper = np.zeros_like(ys)
         pos, neg = ys > 0, ys < 0
         upper[pos], upper[neg] = ys[pos] * model.row_hi[pos], ys[neg] * model.row_lo[neg]
@@ -236,30 +247,84 @@ class ConflictLP:
         if last is None or last[0] != window or window.last == window.first or window.x0 == window.xf:
             return None
         _, model, ys, scale = last
-        n, segments = self.builder.n, window.last - window.first + 1
-        far = segments - 1 if window.x0 else 0  # the segment beyond the junction: p_j, or p_i
-        junction = 2 + 2 * (far - 1) if window.x0 else 2  # the continuity rows between far and its neighbour
-        A = model.A.tocsc()
-        col_far = np.zeros(A.shape[1], dtype=bool)
-        col_far[far * n:(far + 1) * n] = True
-        J = np.zeros(A.shape[0], dtype=bool)
-        J[junction:junction + 2] = True
-        touches_far = np.asarray(abs(A[:, col_far]).sum(axis=1)).ravel() > 0
-        near_rows = ~touches_far & ~J
-        d_near = A[:, ~col_far].T @ np.where(near_rows | J, ys, 0.0)
-        lower = np.minimum(d_near * model.col_lo[~col_far], d_near * model.col_hi[~col_far]).sum()
-        y_near = np.where(near_rows, ys, 0.0)
-        pos, neg = y_near > 0, y_near < 0
-        upper = (y_near[pos] * model.row_hi[pos]).sum() + (y_near[neg] * model.row_lo[neg]).sum()
-        beta = float(lower - upper)  # a . z >= beta on every state the near side reaches at the junction
-        psi = -(A[:, col_far][J].T @ ys[J])  # the same functional, on the far segment's omega
-        seg = self.builder.library.system.segment
-        H = seg.H0 if window.x0 else seg.HT  # the far segment's start (prefix) or end (suffix) state
-        a, *_ = np.linalg.lstsq(H.T, psi, rcond=None)
-        if not np.all(np.isfinite(a)) or np.abs(H.T @ a - psi).max() > 1e-9 * (np.abs(psi).max() + 1.0):
-            return None  # the functional is not one of the state alone: no line in the state plane
-        support = polygons.start_support(a) if window.x0 else polygons.end_support(a)
-        return support < beta - 1e-9 * scale
+        lines = self.junction_lines(model, ys, scale, polygons)
+        if lines is None:
+            return None
+        after, before = lines
+        return after[-1] if window.x0 else before[0]
+
+    def junction_lines(self, model, ys: np.ndarray, scale: float, polygons: "PolygonBank"):
+        """Every line one Farkas ray ys of a sequence LP (`FormulationBuilder.sequence_lp` row order:
+        x0, continuity, xf if present, polytope rows) gives, at every junction s | s+1 (module docstring):
+        (after, before), boolean (l - 1, m) arrays; after[s][q]: walk[:s+1] + q is infeasible from this
+        x0; before[s][q]: q + walk[s+1:] is infeasible to this xf. Each follows from the ray's terms on one
+        side of the junction alone, so it holds whether or not the ray proves the whole LP infeasible.
+        None for one segment, or if the continuity rows are not maps of the states alone."""
+        bounds = self.junction_bounds(model, ys)
+        if bounds is None:
+            return None
+        a_after, beta_after, a_before, beta_before = bounds
+        slack = 1e-9 * scale  # float rounding of the sums
+        return (polygons.start_supports(a_after) < (beta_after - slack)[:, None],
+                polygons.end_supports(a_before) < (beta_before - slack)[:, None])
+
+    def junction_bounds(self, model, ys: np.ndarray):
+        """The bounds behind `junction_lines`, junction by junction (rows s = 0..l-2): a_after[s] . z >=
+        beta_after[s] for every end state z of walk[:s+1] from x0, a_before[s] . z >= beta_before[s] for
+        every start state z of walk[s+1:] that reaches xf. None for one segment or unusable maps."""
+        n = self.builder.n
+        l = model.A.shape[1] // n
+        if l < 2:
+            return None
+        sequence = np.asarray(model.info["sequence"], dtype=int)
+        rows_of = self.rows[sequence]
+        link = model.A.shape[0] - int(rows_of.sum())  # 2 l (no xf rows) or 2 l + 2
+        d = transpose_times(model.A, ys)
+        net = np.minimum(d * model.col_lo, d * model.col_hi).reshape(l, n).sum(axis=1)
+        upper = np.zeros_like(ys)
+        pos, neg = ys > 0, ys < 0
+        upper[pos], upper[neg] = ys[pos] * model.row_hi[pos], ys[neg] * model.row_lo[neg]
+        net -= np.add.reduceat(upper[link:], np.concatenate([[0], np.cumsum(rows_of)[:-1]]))
+        u_x0, u_xf = upper[:2].sum(), upper[2 * l:link].sum()
+        beta_after = np.cumsum(net)[:-1] - u_x0  # a . z >= beta on the end states walk[:s+1] reaches
+        beta_before = np.cumsum(net[::-1])[::-1][1:] - u_xf  # on the start states from which walk[s+1:] reaches xf
+        maps = self._junction_maps(model)
+        if maps is None:
+            return None
+        Y = ys[2:2 * l].reshape(l - 1, 2)  # the continuity rows' multipliers, junction by junction
+        return Y @ maps[0].T, beta_after, Y @ maps[1].T, beta_before
+
+    def candidate_lines(self, h: highspy.Highs, walk, x0, xf, polygons: "PolygonBank") -> list:
+        """The lines of an infeasible candidate's own Farkas ray, read off the Highs object that just
+        solved its sequence LP (no LP of its own): [(kind, sequence, mask)], kind "after" for
+        walk[:s+1] + q from x0, "before" for q + walk[s+1:] to xf; empty if HiGHS gives no ray."""
+        if h.getModelStatus() != highspy.HighsModelStatus.kInfeasible:
+            return []
+        _, has_ray, y = h.getDualRay()
+        if not has_ray:
+            return []
+        model = self.builder.sequence_lp(walk, x0, xf)  # the arrays that LP was given
+        _, ys, scale = farkas_terms(model, np.asarray(y, dtype=float))
+        lines = self.junction_lines(model, ys, scale, polygons) if ys is not None else None
+        if lines is None:
+            return []
+        walk = [int(p) for p in walk]
+        return [("after", walk[:s + 1], lines[0][s]) for s in range(len(walk) - 1)] + \
+            [("before", walk[s + 1:], lines[1][s]) for s in range(len(walk) - 1)]
+
+    def _junction_maps(self, model):
+        """(M0, Mf), 2 x 2: a continuity row pair's functional -y^T A_J on the next segment's omega is
+        H0^T (M0 y), on the previous one's HT^T (Mf y); None if a residual is above rounding."""
+        if getattr(self, "_maps", None) is None:
+            n, seg = self.builder.n, self.builder.library.system.segment
+            J = model.A[2:4].toarray()
+            maps = []
+            for H, block in ((seg.H0, J[:, n:2 * n]), (seg.HT, J[:, :n])):
+                M, *_ = np.linalg.lstsq(H.T, -block.T, rcond=None)
+                ok = np.abs(H.T @ M + block.T).max() <= 1e-12 * (np.abs(block).max() + 1.0)
+                maps.append(M if ok else None)
+            self._maps = tuple(maps) if all(m is not None for m in maps) else ()
+        return self._maps or None
 
     def generalise(self, walk, w: Window, x0, xf) -> Window:
         """A prefix or suffix window without its boundary rows, if that LP is still proved infeasible (a
@@ -309,17 +374,18 @@ class PolygonBank:
         return np.where(np.isfinite(V), V, 0.0), first, bounded
 
     @staticmethod
-    def _support(stack, a: np.ndarray) -> np.ndarray:
+    def _supports(stack, directions: np.ndarray) -> np.ndarray:
         V, first, bounded = stack
-        return np.where(bounded, np.maximum.reduceat(V @ np.asarray(a, dtype=float), first), np.inf)
+        h = np.maximum.reduceat(V @ np.asarray(directions, dtype=float).T, first, axis=0).T
+        return np.where(bounded[None, :], h, np.inf)
 
-    def start_support(self, a) -> np.ndarray:
-        """max over X_0(S_q) of a . z, bounded above for every polytope q."""
-        return self._support(self._start, a)
+    def start_supports(self, directions) -> np.ndarray:
+        """(k, m): max over X_0(S_q) of a . z, bounded above, for each direction a (rows) and polytope q."""
+        return self._supports(self._start, np.atleast_2d(directions))
 
-    def end_support(self, a) -> np.ndarray:
-        """max over X_f(S_q) of a . z, bounded above for every polytope q."""
-        return self._support(self._end, a)
+    def end_supports(self, directions) -> np.ndarray:
+        """(k, m): max over X_f(S_q) of a . z, bounded above, for each direction a (rows) and polytope q."""
+        return self._supports(self._end, np.atleast_2d(directions))
 
 
 @dataclass
@@ -342,6 +408,29 @@ def _end(x) -> tuple[float, float]:
     return tuple(float(v) for v in x)
 
 
+class RuledOut:
+    """The polytopes that separating lines rule out after (or before) one sequence: a boolean mask over
+    the library, with len the number ruled out (what a planner's memory counts)."""
+
+    __slots__ = ("mask", "size")
+
+    def __init__(self, mask: np.ndarray) -> None:
+        self.mask, self.size = mask, int(mask.sum())
+
+    def add(self, mask: np.ndarray) -> None:
+        self.mask |= mask
+        self.size = int(self.mask.sum())
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __contains__(self, q) -> bool:
+        return bool(self.mask[q])
+
+    def __iter__(self):
+        return iter(np.flatnonzero(self.mask).tolist())
+
+
 @dataclass
 class Nogoods:
     """Learned nogoods: polytope sequences no admissible walk contains (`middle`, query-independent),
@@ -351,8 +440,8 @@ class Nogoods:
     prefix: set = field(default_factory=set)
     suffix: set = field(default_factory=set)
     version: int = 0
-    # separating lines: feasible prefix P' -> the set of q with P' + q infeasible from this x0, and
-    # feasible suffix Q' -> the set of q with q + Q' infeasible to this xf
+    # separating lines: prefix P' -> the q with P' + q infeasible from this x0 (`RuledOut`), and
+    # suffix Q' -> the q with q + Q' infeasible to this xf
     after: dict = field(default_factory=dict)
     before: dict = field(default_factory=dict)
 
@@ -396,12 +485,17 @@ class Nogoods:
         (from this x0); with "before", q + sequence (to this xf). Returns how many q are new."""
         table = self.after if kind == "after" else self.before
         seq = tuple(int(p) for p in sequence)
-        old = table.get(seq, frozenset())
-        merged = old | frozenset(int(q) for q in np.flatnonzero(mask))
-        if len(merged) > len(old):
-            table[seq] = merged
+        old = table.get(seq)
+        before = 0 if old is None else len(old)
+        if old is None:
+            if mask.any():
+                table[seq] = RuledOut(np.array(mask, dtype=bool))
+        else:
+            old.add(mask)
+        added = (0 if seq not in table else len(table[seq])) - before
+        if added:
             self.version += 1
-        return len(merged) - len(old)
+        return added
 
     def count(self) -> int:
         return sum(len(v) for v in self.middle.values()) + len(self.prefix) + len(self.suffix)
@@ -418,7 +512,7 @@ class Nogoods:
             return True
         if line is False:
             line = self.after.get(head) if head else None
-        if line is not None and v in line:
+        if line is not None and line.mask[v]:
             return True
         for seq in self.middle.get(v, ()):
             k = len(seq)

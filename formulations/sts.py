@@ -20,9 +20,10 @@ in cost order is the same with or without it, since only walks proved
 infeasible are skipped; off by default because its conflict LPs cost more than
 the candidates it saves on most queries here, README "What the tables say"),
 generalise (False: try each learned prefix or suffix without its boundary),
-separate (False: from each learned prefix (suffix) nogood's ray also the line that separates the
-feasible part beside the conflict's junction from every polytope whose start (end) polygon lies beyond
-it, so one conflict LP rules out P' + q for all those q; `conflicts.py`).
+separate (False: from the Farkas ray of every infeasible candidate's own LP, at each junction s | s+1,
+the line that separates the states walk[:s+1] can reach from every polytope whose start polygon lies
+beyond it, and the mirror line for walk[s+1:] and end polygons; no LP of its own; with learn, the
+conflict windows' rays give lines too; `conflicts.py`).
 With a planner's memory (`Problem.memory`, `paamp_bench.planner`) the nogoods and the windows found
 feasible are kept across queries: middle nogoods for every query, prefix facts for the same x0,
 suffix facts for the same xf; `nogoods` counts those learned in this query, `nogoods_recalled` those
@@ -65,8 +66,9 @@ class SequenceThenSolve(ConflictLearning, Formulation):
                                       "that contain one"),
         Option("generalise", "bool", False, "try each learned prefix or suffix without its boundary rows "
                                             "(one LP; a nogood for every query if it holds)"),
-        Option("separate", "bool", False, "learn from each prefix (suffix) conflict's ray the line that rules out "
-                                          "every next (previous) polytope whose polygon lies beyond it"),
+        Option("separate", "bool", False, "learn from each infeasible candidate's Farkas ray, at every junction, "
+                                          "the line that rules out every next (previous) polytope whose polygon "
+                                          "lies beyond it (no extra LP)"),
     )
 
     def __init__(self) -> None:
@@ -77,9 +79,8 @@ class SequenceThenSolve(ConflictLearning, Formulation):
     def check_options(cls, opts: dict) -> None:
         if opts["lmax"] < opts["lmin"]:
             raise InputError(f"sts option lmax ({opts['lmax']:g}) must be >= lmin ({opts['lmin']:g})")
-        for rule in ("generalise", "separate"):
-            if opts[rule] and not opts["learn"]:
-                raise InputError(f"sts option {rule} refines learned nogoods: it needs learn=True")
+        if opts["generalise"] and not opts["learn"]:
+            raise InputError("sts option generalise refines learned nogoods: it needs learn=True")
 
     def solve(self, problem: Problem) -> "Result":  # noqa: F821
         opts = self.resolve_options(problem.options)
@@ -119,7 +120,7 @@ class SequenceThenSolve(ConflictLearning, Formulation):
                 return lp.solve(prefix, x0, None)[0]
         recall = Stopwatch()  # per-query work on what a planner kept: counted in t_solve below
         store = problem.recall(self.name)  # a warm planner's nogoods; empty for a cold solve
-        nogoods = Nogoods.recall(store, x0, xf) if opts["learn"] else None
+        nogoods = Nogoods.recall(store, x0, xf) if opts["learn"] or opts["separate"] else None
         t_recall = recall.ms
         known = nogoods.count() if nogoods is not None else 0
         if nogoods is None:
@@ -147,22 +148,23 @@ class SequenceThenSolve(ConflictLearning, Formulation):
             if ok:
                 status, walk, omegas = "solved", walk_candidate, W
                 break
-            if nogoods is not None:
+            sides = conflicts.candidate_lines(lp.h, walk_candidate, x0, xf, polygons) if polygons is not None else []
+            if opts["learn"]:
                 found = conflicts.conflict(walk_candidate, x0, xf, memo)
                 if found is not None:
                     window, certificate = found
-                    if polygons is not None:
-                        mask = conflicts.separating_line(window, polygons)
-                        if mask is not None:
-                            side = ("after", walk_candidate[:window.last]) if window.x0 else \
-                                ("before", walk_candidate[window.first + 1:])
-                            new = nogoods.separate(*side, mask)
-                            separated, lines = separated + new, lines + bool(new)
+                    mask = conflicts.separating_line(window, polygons) if polygons is not None else None
+                    if mask is not None:  # the window's own ray: the line at its inner junction
+                        sides.append(("after", walk_candidate[:window.last], mask) if window.x0 else
+                                     ("before", walk_candidate[window.first + 1:], mask))
                     if opts["generalise"]:
                         window = conflicts.generalise(walk_candidate, window, x0, xf)
                     nogoods.add(walk_candidate, window)
                     if (window.x0 or window.xf) and problem.memory is not None:
                         Nogoods.keep(store, certificate)  # a middle nogood holds for every query as it is
+            for side in sides:
+                new = nogoods.separate(*side)
+                separated, lines = separated + new, lines + bool(new)
             if limit is not None and k >= limit:
                 message = f"max_candidates = {limit} reached without an admissible sequence"
                 break

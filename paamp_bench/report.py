@@ -39,6 +39,10 @@ PAPER_TABLE_III = {(1, 1): (6096.54, 6501), (1, 9): (454.718, 498), (3, 1): (20.
                    (5, 1): (247.375, 153), (5, 9): (10.833, 9)}
 
 
+# sts's learning switches: a cell with any of them on is an ablation (its own table), not the paper's sts
+LEARNING_RULES = ("learn", "generalise", "separate")
+
+
 # ---- one row per cell ------------------------------------------------------------------------
 def cell_table(frame: pd.DataFrame) -> pd.DataFrame:
     """summarise() plus the columns the tables select on, all read from the records themselves."""
@@ -50,7 +54,7 @@ def cell_table(frame: pd.DataFrame) -> pd.DataFrame:
     cells["lmax"] = cells["options"].map(lambda o: o.get("lmax"))
     cells["precondition"] = cells["options"].map(lambda o: bool(o.get("precondition", False)))
     # sts with conflict learning is an ablation, not the paper's configuration (its own table)
-    cells["learn"] = cells["options"].map(lambda o: bool(o.get("learn", False) or o.get("generalise", False)))
+    cells["learn"] = cells["options"].map(lambda o: any(bool(o.get(r, False)) for r in LEARNING_RULES))
     cells["track"] = cells["track"].fillna("").astype(str) if "track" in cells else ""
     cells["solved"] = (cells["status"] == "solved").fillna(False).to_numpy(dtype=bool)
     # a query-set cell (cold or warm) answers a query of a committed set: the replanning table's, never
@@ -316,14 +320,14 @@ def table_bnb_rules(cells: pd.DataFrame) -> pd.DataFrame:
 
 
 def table_sts_learning(cells: pd.DataFrame) -> pd.DataFrame:
-    """sts with conflict learning (`learn`, and `generalise` or `separate` beside it) against the same cell without it,
-    same library, query and l_max: LP-checked candidates k, every LP solved (conflict LPs included),
+    """sts with conflict learning (`learn`, `generalise`, `separate`, alone or together) against the same cell
+    without any, same library, query and l_max: LP-checked candidates k, every LP solved (conflict LPs included),
     t_solve, nogoods learned, walks pruned at extension and complete candidates skipped."""
     c = _default(cells)
     sts = c[(c.method == "sts") & ~c.precondition]
     # astype(bool): on no rows, map gives an object Series, which pandas would take as column labels
-    learn = sts.options.map(lambda o: bool(o.get("learn"))).astype(bool)
-    rules_of = sts.options.map(lambda o: ",".join(["learn"] + [r for r in ("generalise", "separate") if o.get(r)]))
+    learn = sts.options.map(lambda o: any(bool(o.get(r)) for r in LEARNING_RULES)).astype(bool)
+    rules_of = sts.options.map(lambda o: ",".join(r for r in LEARNING_RULES if o.get(r)))
     rows = []
     for _, on in sts[learn].sort_values(["system", "lmax", "variant_label"]).iterrows():
         off = sts[(sts.system == on.system) & (sts.lmax == on.lmax) & ~learn]
@@ -608,10 +612,11 @@ SECTIONS = (
      "`learn`: a nogood from each infeasible candidate (its shortest infeasible prefix from x0, else suffix to "
      "xf, each proved by its own LP's Farkas ray with a margin of 1e-4; `formulations/conflicts.py`), and no walk "
      "containing one is generated or checked; `generalise`: each also tried without its boundary rows (a nogood "
-     "for every query); `separate`: from each prefix (suffix) conflict's ray also the line at its junction that rules "
-     "out every next (previous) polytope whose start (end) polygon lies beyond it (`lines` learned, `pairs ruled "
-     "out`: prefix-polytope pairs they exclude). k counts LP-checked candidates as the paper's k does; `LPs` counts every LP solved, the "
-     "conflict LPs included. `same plan`: the first admissible walk is the same, as it must be."),
+     "for every query); `separate`: from the Farkas ray of every infeasible candidate's own LP (no LP of its "
+     "own), at each junction, the line that rules out every next (previous) polytope whose start (end) polygon "
+     "lies beyond it, and with `learn` the line of each conflict window's ray too (`lines` that ruled out "
+     "something new, `pairs ruled out`: (sequence, polytope) pairs they exclude). k counts LP-checked "
+     "candidates as the paper's k does; `LPs` counts every LP solved, the conflict LPs included. `same plan`: the first admissible walk is the same, as it must be."),
     ("query_sets", "The query sets: every configuration over every query, ranked within its track",
      "Cold cells only (each query alone on a fresh planner), the eight systems' committed query sets together "
      "(`results/queries/`); an unsolved query counts at its time limit in the shifted geometric mean "

@@ -166,20 +166,24 @@ def test_pushed_out_polygon_contains_the_slack_disc():
     assert np.isfinite(pushed_out(tiny_edge, 0.01)).all()  # the unconfirmed edge is dropped
 
 
-def test_separated_pairs_are_infeasible_and_the_plan_is_kept(lib3):
-    """sts with `separate` returns the plan sts finds without learning, checks no more candidates than
-    `learn` alone, and every (prefix, polytope) pair a separating line rules out is infeasible from x0
+@pytest.mark.parametrize("learn", [False, True])
+def test_separated_pairs_are_infeasible_and_the_plan_is_kept(lib3, learn):
+    """sts with `separate` returns the plan sts finds without it and checks fewer candidates; alone it
+    solves no LP but the candidates' (its lines come from their rays); with `learn` it checks no more
+    candidates than `learn` alone. Every (prefix, polytope) pair a line rules out is infeasible from x0
     by an independent LP (scipy), as is every (polytope, suffix) pair to xf."""
     from paamp_bench.planner import Planner
 
-    planner = Planner(lib3, "sts", {"lmax": 9, "learn": True, "separate": True})
+    planner = Planner(lib3, "sts", {"lmax": 9, "learn": learn, "separate": True})
     on = planner.plan(X0, XF)
     off = get_method("sts").run(Problem(lib3, X0, XF, options={"lmax": 9}))
-    learn = get_method("sts").run(Problem(lib3, X0, XF, options={"lmax": 9, "learn": True}))
-    assert on.status == off.status == "solved" and on.sequence == off.sequence
-    assert on.k <= learn.k
+    assert on.status == off.status == "solved" and on.sequence == off.sequence and on.k < off.k
     stats = on.settings["search_stats"]
     assert stats["separating_lines"] >= 1 and stats["separated"] >= stats["separating_lines"]
+    if learn:
+        assert on.k <= get_method("sts").run(Problem(lib3, X0, XF, options={"lmax": 9, "learn": True})).k
+    else:
+        assert on.lps == on.k and stats["conflict_lps"] == 0
     builder = FormulationBuilder(lib3)
     store, checked = planner.memory["sts"], 0
     for kind in ("after", "before"):
@@ -211,11 +215,61 @@ def test_pruned_search_with_lines_yields_the_unblocked_walks_in_order(lib3):
     _check_pruned_search(args, plain, ng)
 
 
-def test_rules_need_learning():
-    """generalise and separate refine learned nogoods: asking for them without learn is refused."""
+def test_generalise_needs_learning():
+    """generalise refines learned nogoods: asking for it without learn is refused (separate is not)."""
     from paamp_bench.errors import InputError
 
     sts = get_method("sts")
-    for rule in ("generalise", "separate"):
-        with pytest.raises(InputError, match="needs learn=True"):
-            sts.resolve_options({rule: True})
+    with pytest.raises(InputError, match="needs learn=True"):
+        sts.resolve_options({"generalise": True})
+    assert sts.resolve_options({"separate": True})["separate"]
+
+
+def _minimum(model, objective) -> float | None:
+    """min objective . x over the LP `model` by scipy's HiGHS (None if infeasible)."""
+    A = sp.csr_matrix(model.A)
+    eq = np.isfinite(model.row_lo) & (model.row_lo == model.row_hi)
+    up = np.isfinite(model.row_hi) & ~eq
+    res = linprog(objective, A_ub=A[up], b_ub=model.row_hi[up], A_eq=A[eq], b_eq=model.row_hi[eq],
+                  bounds=list(zip(model.col_lo, model.col_hi)), method="highs")
+    return res.fun if res.status == 0 else None
+
+
+def test_junction_bounds_hold_on_each_side(lib3):
+    """For the Farkas rays of the swing-up's first infeasible candidates, every junction's bound holds:
+    the minimum of a_after[s] . z over the end states z that walk[:s+1] reaches from x0 (an LP by scipy)
+    is at least beta_after[s], and the minimum of a_before[s] . z over the start states from which
+    walk[s+1:] reaches xf at least beta_before[s]; the two are one line (a_before = -a_after), and on
+    some junction they separate (beta_after + beta_before > 0: the two sides cannot meet)."""
+    from formulations.conflicts import farkas_terms
+
+    builder = FormulationBuilder(lib3)
+    seg = lib3.system.segment
+    n = builder.n
+    graph, args = _search_args(lib3)
+    conflicts, checked, separating = ConflictLP(builder), 0, 0
+    for walk, _ in zip((w for w, _ in WalkSearch(*args)), range(12)):
+        model = conflicts.model(walk, Window(0, len(walk) - 1, True, True), X0, XF)
+        y = conflicts.ray(model)
+        if y is None or len(walk) < 2:
+            continue
+        _, ys, _ = farkas_terms(model, y)
+        a_after, beta_after, a_before, beta_before = conflicts.junction_bounds(model, ys)
+        # one line per junction: on a state z both sides share, a_after . z = -a_before . z (the
+        # continuity rows' functional vanishes), so a . z >= beta_after on one side, <= -beta_before on the other
+        np.testing.assert_allclose(a_before, -a_after, rtol=1e-9, atol=1e-12)
+        separating += int(np.any(beta_after + beta_before > 0))
+        for s in range(len(walk) - 1):
+            prefix = builder.sequence_lp(walk[:s + 1], X0, None)
+            c = np.zeros(prefix.A.shape[1])
+            c[s * n:(s + 1) * n] = seg.HT.T @ a_after[s]
+            low = _minimum(prefix, c)
+            assert low is None or low >= beta_after[s] - 1e-7 * (1 + abs(beta_after[s]))
+            suffix = builder.sequence_lp(walk[s + 1:], X0, XF)
+            suffix.row_lo[:2], suffix.row_hi[:2] = -np.inf, np.inf
+            c = np.zeros(suffix.A.shape[1])
+            c[:n] = seg.H0.T @ a_before[s]
+            low = _minimum(suffix, c)
+            assert low is None or low >= beta_before[s] - 1e-7 * (1 + abs(beta_before[s]))
+            checked += 1
+    assert checked >= 10 and separating >= 1
