@@ -871,6 +871,17 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     return _save(fig, out_dir / "scaling.png")
 
 
+def table_machines(frame: pd.DataFrame) -> pd.DataFrame:
+    """Per machine of the current records: the methods it measured, its records, the dates and the median
+    of its runs' calibration LP (ms)."""
+    rows = []
+    for machine, g in frame.groupby(frame["machine"].astype(str)):
+        rows.append({"machine": machine.replace(" | ", ", "), "methods": ", ".join(sorted(set(g["method"]))), "records": len(g),
+                     "from": str(g["timestamp"].min())[:10], "to": str(g["timestamp"].max())[:10],
+                     "calibration LP (ms, median)": _fmt(float(np.median(g["calibration_ms"])), 3)})
+    return pd.DataFrame(rows)
+
+
 def provenance_line(frame: pd.DataFrame) -> str:
     machines = "; ".join(sorted(set(map(str, frame["machine"]))))
     return (f"{len(frame)} current records (git {', '.join(sorted(set(map(str, frame['git_sha']))))}; "
@@ -947,6 +958,12 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
                           "the fraction of hit-and-run points inside a polytope where |u(t_k)| > u_max at some "
                           "sample (mean and max over polytopes). What a library built by the paper's method "
                           "alone would have been.", uncut)
+    parts += _section("Where each method was measured",
+                      "The records of one report can come from more than one machine (a method is re-measured "
+                      "when its code changes). Times of methods measured on different machines are not like "
+                      "for like: the calibration LP (the same small LP, timed in every run) shows the "
+                      "machines' ratio for that LP only, and a method's own ratio can differ.",
+                      table_machines(frame))
     parts += _section("What a status means", "",
                       pd.DataFrame([{"status": k, "meaning": v} for k, v in STATUS_MEANING.items()]))
     atomic_write(out, "\n".join(parts) + "\n")

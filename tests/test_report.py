@@ -12,8 +12,8 @@ from paamp_bench.fsutil import atomic_write
 from paamp_bench.harness import failure_result, variant
 from paamp_bench.library import default_library_path, load_library
 from paamp_bench.records import Record, Result, Results
-from paamp_bench.report import (cell_table, table_formulations, table_ii, table_query_sets, table_replanning,
-                                 tables, write_report)
+from paamp_bench.report import (cell_table, table_formulations, table_ii, table_machines, table_query_sets,
+                                 table_replanning, tables, write_report)
 from paamp_bench.runner import ProvenanceOf, expand
 
 GRID = {"repeats": {"sts": 3, "*": 1}, "time_limit": {"sts": 60, "bnb": 120, "*": 60},
@@ -87,12 +87,25 @@ def test_write_report_from_records_alone(handmade, tmp_path):
     out = write_report(handmade, tmp_path / "REPORT.md", update_readme=False)
     text = out.read_text()
     for caption in ("Table I", "Table II", "Formulations on the same libraries", "Library statistics",
-                    "What a status means", "differed between repeats"):
+                    "What a status means", "differed between repeats", "Where each method was measured"):
         assert caption in text
     assert f"{_sgm(4, 12):.2f}" in text and "| sts(lmax=9) " in text
     assert (tmp_path / "plots" / "trajectory-system-3.png").stat().st_size > 10_000
     assert (tmp_path / "plots" / "phase-system-8.png").is_file()
     assert (tmp_path / "plots" / "performance-profile.png").is_file()
+
+
+def test_machines_table_splits_records_by_machine():
+    import pandas as pd
+    frame = pd.DataFrame({"machine": ["vm | A | 2 cores"] * 3 + ["vm | B | 2 cores"],
+                          "method": ["sts", "bnb", "sts", "sts"],
+                          "timestamp": ["2026-12-02T1", "2026-12-01T1", "2026-12-03T1", "2026-12-09T1"],
+                          "calibration_ms": [0.5, 0.7, 0.6, 0.9]})
+    t = table_machines(frame).set_index("machine")
+    assert t.at["vm, A, 2 cores", "methods"] == "bnb, sts" and t.at["vm, A, 2 cores", "records"] == 3
+    assert (t.at["vm, A, 2 cores", "from"], t.at["vm, A, 2 cores", "to"]) == ("2026-12-01", "2026-12-03")
+    assert float(t.at["vm, A, 2 cores", "calibration LP (ms, median)"]) == 0.6
+    assert float(t.at["vm, B, 2 cores", "calibration LP (ms, median)"]) == 0.9
 
 
 def test_report_does_not_import_solvers():
