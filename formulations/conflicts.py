@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 import highspy
 import numpy as np
 
+from paamp_bench.builder import SequenceLP
 from paamp_bench.graph import WalkSearch
 from paamp_bench.lp import new_highs, pass_arrays
 
@@ -294,16 +295,17 @@ class ConflictLP:
         Y = ys[2:2 * l].reshape(l - 1, 2)  # the continuity rows' multipliers, junction by junction
         return Y @ maps[0].T, beta_after, Y @ maps[1].T, beta_before
 
-    def candidate_lines(self, h: highspy.Highs, walk, x0, xf, polygons: "PolygonBank") -> list:
-        """The lines of an infeasible candidate's own Farkas ray, read off the Highs object that just
-        solved its sequence LP (no LP of its own): [(kind, sequence, mask)], kind "after" for
-        walk[:s+1] + q from x0, "before" for q + walk[s+1:] to xf; empty if HiGHS gives no ray."""
+    def candidate_lines(self, lp: SequenceLP, walk, polygons: "PolygonBank") -> list:
+        """The lines of an infeasible candidate's own Farkas ray, read off the reused SequenceLP that just
+        solved its LP (its Highs object and the arrays it was given; no LP of its own):
+        [(kind, sequence, mask)], kind "after" for walk[:s+1] + q from x0, "before" for q + walk[s+1:] to
+        xf; empty if HiGHS gives no ray."""
+        h, model = lp.h, lp.model
         if h.getModelStatus() != highspy.HighsModelStatus.kInfeasible:
             return []
         _, has_ray, y = h.getDualRay()
         if not has_ray:
             return []
-        model = self.builder.sequence_lp(walk, x0, xf)  # the arrays that LP was given
         _, ys, scale = farkas_terms(model, np.asarray(y, dtype=float))
         lines = self.junction_lines(model, ys, scale, polygons) if ys is not None else None
         if lines is None:
@@ -545,23 +547,25 @@ class PrunedWalkSearch(WalkSearch):
 
     nogoods: Nogoods = field(default_factory=Nogoods)
     _version: list = field(default_factory=list)  # the nogoods' version when each node was pushed
-    # what the children of one parent share, looked up once per (parent, nogoods version): a popped
-    # walk pushes all its successors in a row
+    # what the children of one parent share, looked up once per (parent, nogoods version): siblings are
+    # pushed one at a time, often in a row
     _parent: tuple = (None, -1)
     _head: tuple = ()
     _head_blocked: bool = False
     _line: object = None
 
-    def _push(self, g: float, v: int, length: int, parent: int, complete: bool = False) -> None:
+    def _push(self, g: float, v: int, length: int, parent: int, complete: bool = False, key: tuple = (),
+              sibling: tuple[int, int] = (-1, -1)) -> bool:
         ng = self.nogoods
         if not complete and ng.version:
             if self._parent != (parent, ng.version):
                 self._look_at(parent)
             if self._head_blocked or ng.closes(self._head, int(v), self._line):
                 self.stats["pruned"] = self.stats.get("pruned", 0) + 1
-                return
-        super()._push(g, v, length, parent, complete)
+                return False
+        super()._push(g, v, length, parent, complete, key, sibling)
         self._version.append(ng.version)
+        return True
 
     def _look_at(self, parent: int) -> None:
         """The parent's walk, whether a nogood learned since it was pushed blocks it, and its line."""

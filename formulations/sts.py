@@ -148,7 +148,7 @@ class SequenceThenSolve(ConflictLearning, Formulation):
             if ok:
                 status, walk, omegas = "solved", walk_candidate, W
                 break
-            sides = conflicts.candidate_lines(lp.h, walk_candidate, x0, xf, polygons) if polygons is not None else []
+            sides = conflicts.candidate_lines(lp, walk_candidate, polygons) if polygons is not None else []
             if opts["learn"]:
                 found = conflicts.conflict(walk_candidate, x0, xf, memo)
                 if found is not None:
