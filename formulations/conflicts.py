@@ -57,9 +57,9 @@ from dataclasses import dataclass, field
 import highspy
 import numpy as np
 
-from paamp_bench.builder import SequenceLP
-from paamp_bench.graph import WalkSearch
 from paamp_bench.lp import new_highs, pass_arrays
+
+from .walks import WalkSearch
 
 MARGIN = 1e-4  # relative Farkas margin a nogood needs (1e3 x HiGHS's primal feasibility tolerance)
 # how far a mode-graph polygon is pushed out along its edge normals before a separating line may exclude
@@ -295,17 +295,16 @@ class ConflictLP:
         Y = ys[2:2 * l].reshape(l - 1, 2)  # the continuity rows' multipliers, junction by junction
         return Y @ maps[0].T, beta_after, Y @ maps[1].T, beta_before
 
-    def candidate_lines(self, lp: SequenceLP, walk, polygons: "PolygonBank") -> list:
-        """The lines of an infeasible candidate's own Farkas ray, read off the reused SequenceLP that just
-        solved its LP (its Highs object and the arrays it was given; no LP of its own):
-        [(kind, sequence, mask)], kind "after" for walk[:s+1] + q from x0, "before" for q + walk[s+1:] to
-        xf; empty if HiGHS gives no ray."""
-        h, model = lp.h, lp.model
+    def candidate_lines(self, h: highspy.Highs, walk, x0, xf, polygons: "PolygonBank") -> list:
+        """The lines of an infeasible candidate's own Farkas ray, read off the Highs object that just
+        solved its sequence LP (no LP of its own): [(kind, sequence, mask)], kind "after" for
+        walk[:s+1] + q from x0, "before" for q + walk[s+1:] to xf; empty if HiGHS gives no ray."""
         if h.getModelStatus() != highspy.HighsModelStatus.kInfeasible:
             return []
         _, has_ray, y = h.getDualRay()
         if not has_ray:
             return []
+        model = self.builder.sequence_lp(walk, x0, xf)  # the arrays that LP was given
         _, ys, scale = farkas_terms(model, np.asarray(y, dtype=float))
         lines = self.junction_lines(model, ys, scale, polygons) if ys is not None else None
         if lines is None:

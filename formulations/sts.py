@@ -38,10 +38,10 @@ import numpy as np
 
 from paamp_bench.builder import SequenceLP
 from paamp_bench.errors import InputError
-from paamp_bench.graph import WalkSearch
 
 from .base import FIRST_PLAN, Formulation, Option, Problem, Stopwatch, register
 from .conflicts import ConflictLearning, Memo, Nogoods, PrunedWalkSearch
+from .walks import WalkSearch
 
 @register
 class SequenceThenSolve(ConflictLearning, Formulation):
@@ -148,7 +148,7 @@ class SequenceThenSolve(ConflictLearning, Formulation):
             if ok:
                 status, walk, omegas = "solved", walk_candidate, W
                 break
-            sides = conflicts.candidate_lines(lp, walk_candidate, polygons) if polygons is not None else []
+            sides = conflicts.candidate_lines(lp.h, walk_candidate, x0, xf, polygons) if polygons is not None else []
             if opts["learn"]:
                 found = conflicts.conflict(walk_candidate, x0, xf, memo)
                 if found is not None:

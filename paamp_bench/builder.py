@@ -436,11 +436,10 @@ class SequenceLP:
         self.h.setOptionValue("simplex_dual_edge_weight_strategy", 0)
         self.h.setOptionValue("simplex_scale_strategy", 0)
         self.count = 0
-        self.model = None  # the arrays of the last LP solved
 
     def solve(self, sequence, x0, xf) -> tuple[bool, np.ndarray | None]:
         """(admissible, omegas (l, n) or None). xf None tests only forward reachability from x0."""
-        model = self.model = self.builder.sequence_lp(sequence, x0, xf)  # kept: a conflict reads its ray
+        model = self.builder.sequence_lp(sequence, x0, xf)
         pass_arrays(self.h, model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi)
         self.h.run()
         self.count += 1

@@ -8,7 +8,7 @@ from scipy.optimize import linprog
 from formulations import Problem, get_method
 from formulations.conflicts import ConflictLP, Memo, Nogoods, PrunedWalkSearch, Window, farkas_margin
 from paamp_bench.builder import FormulationBuilder
-from paamp_bench.graph import WalkSearch
+from formulations.walks import WalkSearch
 from paamp_bench.library import default_library_path, load_library
 from paamp_bench.builder import ModelArrays
 

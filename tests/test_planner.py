@@ -7,7 +7,7 @@ from formulations import Problem
 from formulations.conflicts import MARGIN, ConflictLP, Memo, Window, farkas_margin
 from paamp_bench.builder import FormulationBuilder
 from paamp_bench.errors import InputError
-from paamp_bench.graph import WalkSearch
+from formulations.walks import WalkSearch
 from paamp_bench.harness import Cell, run_cell
 from paamp_bench.library import default_library_path, load_library
 from paamp_bench.planner import Planner, cold_and_warm

@@ -7,7 +7,7 @@ import pytest
 
 from formulations import Problem, get_method
 from paamp_bench.errors import InputError
-from paamp_bench.graph import WalkSearch
+from formulations.walks import WalkSearch
 from paamp_bench.verify import verify_plan
 
 X0, XF = [0.0, 0.0], [np.pi, 0.0]
