@@ -10,6 +10,9 @@ from paamp_bench.systems import System
 
 SYSTEM = System(0, 3, 1.0, 1e6)
 
+# the module each optional peer method needs (pip install 'paamp-bench[peers]'): its tests skip without it
+PEER_MODULES = {"gcs-drake": "pydrake", "gcs-gcsopt": "gcsopt", "gcs-gcsopt-milp": "gcsopt"}
+
 
 def box_library(boxes, system=SYSTEM) -> PolytopeLibrary:
     A, b, starts = [], [], [0]

@@ -27,7 +27,10 @@ def problem(case, **kw):
 
 @pytest.mark.parametrize("name", sorted(REGISTRY))
 def test_every_registered_method_smoke(name):
-    """benchopt-style: one parametrised test over the registry, on a library where l = 2 is the answer."""
+    """benchopt-style: one parametrised test over the registry, on a library where l = 2 is the answer
+    (a peer whose optional extra is absent skips: tests/test_peers.py checks its error record)."""
+    if name in handbuilt.PEER_MODULES:
+        pytest.importorskip(handbuilt.PEER_MODULES[name])
     opts = {"prune": False} if name == "sts" else {}
     r = get_method(name).run(problem(handbuilt.two_step, options=opts))
     assert r.status == "solved", r.message

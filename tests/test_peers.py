@@ -14,7 +14,7 @@ from formulations.gcs import Layers
 from paamp_bench.library import library_path, load_library
 
 PEERS = ["gcs-drake", "gcs-gcsopt", "gcs-gcsopt-milp"]
-NEEDS = {"gcs-drake": "pydrake", "gcs-gcsopt": "gcsopt", "gcs-gcsopt-milp": "gcsopt"}
+NEEDS = handbuilt.PEER_MODULES
 
 
 def problem(case, **kw):
