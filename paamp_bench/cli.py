@@ -456,6 +456,8 @@ def _records(args) -> Path:
 def cmd_results(args) -> int:
     from .records import Results
 
+    if args.prune:
+        return _prune(_records(args))
     if args.format == "parquet" and not args.out:
         raise InputError("--format parquet needs --out FILE")
     results = Results.load(_records(args))
@@ -470,6 +472,21 @@ def cmd_results(args) -> int:
         sys.stdout.write(text)
     else:
         print(f"{len(results)} records written to {args.out}", file=sys.stderr)
+    return 0
+
+
+def _prune(folder: Path) -> int:
+    """Delete a records folder's superseded record files (older code or library, or a newer record of the
+    same cell and repeat): what the report, regress and the runner never read again."""
+    from .records import superseded_files
+
+    if not folder.is_dir():
+        raise InputError(f"--prune {folder}: give a records folder")
+    stale, current = superseded_files(folder)
+    for path in stale:
+        path.unlink()
+    print(f"{len(stale)} superseded records removed from {folder}, {current} current ones kept"
+          + (" (a git checkout keeps the removed ones in its history)" if stale else ""), file=sys.stderr)
     return 0
 
 
@@ -671,6 +688,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="output file (default: standard output; required for parquet)")
     s.add_argument("--all", action="store_true",
                    help="every record, also those of older code or libraries (default: current ones only)")
+    s.add_argument("--prune", action="store_true",
+                   help="delete the superseded record files of --results instead (older code or library, or "
+                        "replaced by a newer record of the same cell and repeat); export nothing")
     return p
 
 

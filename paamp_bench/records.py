@@ -394,13 +394,19 @@ class Results:
 
     def current(self) -> "Results":
         """Records whose code files and library hash are those on disk now (the report's and regress' view)."""
+        keep = self.current_mask()
+        return Results(self.frame[keep].reset_index(drop=True))
+
+    def current_mask(self) -> np.ndarray:
+        """Row by row, whether a record is current: its code files hash as they do now (and no core module
+        was added since: the runner would rerun it), its library is the one on disk, and no newer record
+        of the same cell and repeat exists."""
         from .library import library_path, library_sha256
 
         df = self.frame
         if not len(df):
-            return self
+            return np.zeros(0, dtype=bool)
         core = set(core_files())
-        # current: its files hash as they did, and no core module was added since (the runner would rerun it)
         code_now = {files: hash_files(files) if core <= set(files) else None
                     for files in {tuple(f) for f in df["code_files"]}}
         lib_now = {}
@@ -409,15 +415,15 @@ class Results:
                 lib_now[(system, role)] = library_sha256(library_path(system, role))
             except InputError:
                 lib_now[(system, role)] = None
-        keep = [code_now[tuple(f)] == c and lib_now[(int(s), str(r))] == sha
-                for f, c, s, r, sha in zip(df["code_files"], df["code_hash"], df["system"], df["library_role"],
-                                           df["library_sha256"])]
-        df = df[np.array(keep, dtype=bool)]
+        keep = np.array([code_now[tuple(f)] == c and lib_now[(int(s), str(r))] == sha
+                         for f, c, s, r, sha in zip(df["code_files"], df["code_hash"], df["system"],
+                                                    df["library_role"], df["library_sha256"])], dtype=bool)
         # the solver's version is part of a record's identity (the runner re-measures a cell when it
         # changes) but not checked here, so that a report reads records of solvers it has not installed:
         # of the records left for one (cell, repeat), only the newest counts, never two as two repeats
-        newest = df.sort_values("timestamp", kind="stable").drop_duplicates(["key", "repeat"], keep="last")
-        return Results(df.loc[sorted(newest.index)].reset_index(drop=True))
+        kept = df[keep].reset_index().sort_values("timestamp", kind="stable")
+        newest = set(kept.drop_duplicates(["key", "repeat"], keep="last")["index"])
+        return np.array([i in newest for i in df.index], dtype=bool)
 
     def export(self, path: str | Path | None, fmt: str) -> str | None:
         """Write CSV, JSON (records) or Parquet; object columns as JSON text. Returns the text if path is None."""
@@ -448,13 +454,25 @@ class Results:
 
 def read_records(folder: Path) -> list[Record]:
     """Every record file in a folder; a file that is not a record is an InputError naming it."""
-    records = []
+    return [record for _, record in record_files(folder)]
+
+
+def record_files(folder: Path) -> list[tuple[Path, Record]]:
+    """Every record file in a folder with its record, in file-name order."""
+    out = []
     for path in sorted(folder.glob("*.json")):
         try:
-            records.append(Record.from_json(json.loads(path.read_text())))
+            out.append((path, Record.from_json(json.loads(path.read_text()))))
         except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError, KeyError, TypeError) as exc:
             raise InputError(f"{path}: not a result record ({type(exc).__name__}: {exc})") from None
-    return records
+    return out
+
+
+def superseded_files(folder: Path) -> tuple[list[Path], int]:
+    """The record files of a folder that are not current (`Results.current_mask`), and how many are."""
+    pairs = record_files(folder)
+    mask = Results.from_records([r for _, r in pairs]).current_mask() if pairs else np.zeros(0, dtype=bool)
+    return [path for (path, _), keep in zip(pairs, mask) if not keep], int(mask.sum())
 
 
 def _read_export(path: Path):

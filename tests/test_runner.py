@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -91,11 +92,17 @@ def test_a_replaced_library_reruns_its_cells_only(tiny_run, tmp_path, monkeypatc
     assert len(shas[3]) == 2 and len(shas[8]) == 1
 
 
-def test_editing_one_formulation_reruns_its_cells_only(tiny_run, tmp_path, monkeypatch):
+def _code_copy(tmp_path, monkeypatch) -> Path:
+    """A copy of the package's code that the records hash instead of the real one (to edit it)."""
     code = tmp_path / "code"
     for pkg in ("paamp_bench", "formulations"):
         shutil.copytree(records_module.CODE_ROOT / pkg, code / pkg)
     monkeypatch.setattr(records_module, "CODE_ROOT", code)
+    return code
+
+
+def test_editing_one_formulation_reruns_its_cells_only(tiny_run, tmp_path, monkeypatch):
+    code = _code_copy(tmp_path, monkeypatch)
     work = tmp_path / "records"
     shutil.copytree(tiny_run, work)
     assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 0
@@ -136,6 +143,30 @@ def test_a_cell_remeasured_under_another_solver_version_counts_once(tiny_run, tm
     again = after[(after.key == rec.key.digest[:16]) & (after.repeat == rec.repeat)]
     assert len(again) == 1 and again.solver_version.iloc[0] == "9.9.9" and again.t_solve_ms.iloc[0] == 123456.0
     assert not after.duplicated(["key", "repeat"]).any()
+
+
+def test_prune_removes_exactly_the_superseded_records(tiny_run, tmp_path, monkeypatch):
+    """`results --prune` deletes the records the report no longer reads (an older code version's, and
+    one replaced by a newer record of the same cell and repeat) and keeps every current one."""
+    code = _code_copy(tmp_path, monkeypatch)
+    work = tmp_path / "records"
+    shutil.copytree(tiny_run, work)
+    with open(code / "formulations" / "bnb.py", "a") as f:
+        f.write("\n# an edit: bnb's two records go stale and are re-measured\n")
+    assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] == 2
+    replaced = next(p for p in sorted(work.glob("*.json")) if json.loads(p.read_text())["key"]["method"] == "sts")
+    newer = json.loads(replaced.read_text())  # a current record (sts's code is unchanged)
+    newer["provenance"]["timestamp"] = "2999-01-01T00:00:00+00:00"
+    (work / "newer.json").write_text(json.dumps(newer))  # replaces that cell's and repeat's record
+    before = Results.load(work).current().frame
+    assert len(list(work.glob("*.json"))) == 9 and len(before) == 6
+    assert main(["results", "--prune", "--results", str(work)]) == 0
+    left = sorted(p.name for p in work.glob("*.json"))
+    assert len(left) == 6 and "newer.json" in left and replaced.name not in left
+    after = Results.load(work)
+    assert len(after.current()) == len(after) == 6
+    assert sorted(after.frame.key + after.frame.repeat.astype(str)) == sorted(before.key + before.repeat.astype(str))
+    assert main(["results", "--prune", "--results", str(work / "newer.json")]) == 2  # a folder only
 
 
 def test_regress_detects_doctored_baselines(tiny_run, tmp_path):
