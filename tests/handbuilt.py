@@ -10,6 +10,34 @@ from paamp_bench.systems import System
 
 SYSTEM = System(0, 3, 1.0, 1e6)
 
+# Committed files (libraries, query sets) were built on one CPU; numpy's OpenBLAS picks its kernels by CPU,
+# so on another one the same code gives the same numbers to rounding only (seeds fitted by least squares
+# differ in the last bit), and the steps downstream carry that further: an LP's solution to about 1e-8,
+# a region grown by IRIS rounds, bisections and Clarabel to about 3e-3 (measured, an Intel build checked
+# on an AMD machine). Comparisons with a committed file use these tolerances; bit-exact determinism is
+# checked by building twice in one process.
+ROUNDING = 1e-9  # relative: a closed-form computation on another CPU
+SOLVED = 1e-6  # relative: what an LP solve returns on another CPU
+ITERATED = 1e-2  # absolute: a region grown on another CPU (rows and offsets; measured up to 2.5e-3)
+
+
+def assert_same_json(got, want, rel: float = ROUNDING, path: str = "") -> None:
+    """got == want for JSON-like data, floats to within `rel` (relative, or absolute near 0); every key,
+    string, int, bool and list length exactly."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and sorted(got) == sorted(want), f"{path}: keys {sorted(got)} != {sorted(want)}"
+        for k in want:
+            assert_same_json(got[k], want[k], rel, f"{path}.{k}")
+    elif isinstance(want, (list, tuple)):
+        assert isinstance(got, (list, tuple)) and len(got) == len(want), f"{path}: lengths differ"
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_same_json(g, w, rel, f"{path}[{i}]")
+    elif isinstance(want, float) and not isinstance(got, bool) and isinstance(got, (int, float)):
+        assert abs(got - want) <= rel * max(1.0, abs(want)), f"{path}: {got!r} != {want!r}"
+    else:
+        assert type(got) is type(want) and got == want, f"{path}: {got!r} != {want!r}"
+
+
 # the module each optional peer method needs (pip install 'paamp-bench[peers]'): its tests skip without it
 PEER_MODULES = {"gcs-drake": "pydrake", "gcs-gcsopt": "gcsopt", "gcs-gcsopt-milp": "gcsopt"}
 

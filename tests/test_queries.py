@@ -5,6 +5,8 @@ import json
 import numpy as np
 import pytest
 
+import handbuilt
+
 from paamp_bench.errors import InputError
 from paamp_bench.model import simulate
 from paamp_bench.queries import QuerySettings, build_query_set, check_plan, load_query_set, query_path
@@ -35,9 +37,14 @@ def test_committed_sets_hold_the_swing_up_and_admissible_planted_plans(sid):
 
 
 def test_set_is_deterministic_and_independent_of_any_library():
-    """Rebuilding system 3's set from its seed gives the committed file exactly; no library is read."""
+    """Rebuilding system 3's set from its seed gives the same set twice in one process (bit for bit) and
+    the committed file (to `handbuilt.SOLVED`: it was built on another CPU, and the planted plans come
+    from LPs; measured 4e-9); no library is read."""
     committed = json.loads(query_path(3).read_text())
-    assert build_query_set(3, committed["seed"], QuerySettings(**committed["settings"])) == committed
+    settings = QuerySettings(**committed["settings"])
+    rebuilt = build_query_set(3, committed["seed"], settings)
+    assert build_query_set(3, committed["seed"], settings) == rebuilt
+    handbuilt.assert_same_json(rebuilt, committed, rel=handbuilt.SOLVED)
 
 
 def test_check_plan_catches_a_broken_plan():
