@@ -648,12 +648,27 @@ def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.nda
     return float(per.max()), per
 
 
-def library_continuous_bounds(library) -> np.ndarray:
+def _continuous_job(args) -> float:
+    system_id, A, b, times, at_times = args
+    from .systems import get_system
+
+    return continuous_bound(get_system(system_id), A, b, times, at_times)[0]
+
+
+def library_continuous_bounds(library, workers: int | None = None) -> np.ndarray:
     """continuous_bound of every polytope of a loaded library, from what its certificate proves at its
-    certified times (which must include 0 and T)."""
+    certified times (which must include 0 and T); polytopes in `workers` processes (default: one per
+    core), since each takes about 1200 LPs (0.35 s) on a 41-time library."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
     from .certificate import check_certificate
 
     _, times, table = check_certificate(library.certificate, library.system, library.A, library.b,
                                         library.row_start, by_time=True)
-    return np.array([continuous_bound(library.system, A, b, times, table[i])[0]
-                     for i, (A, b) in enumerate(library.polytopes())])
+    jobs = [(library.system.id, A, b, times, table[i]) for i, (A, b) in enumerate(library.polytopes())]
+    workers = workers or min(len(jobs), os.cpu_count() or 1)
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            return np.array(list(pool.map(_continuous_job, jobs, chunksize=4)))
+    return np.array([_continuous_job(j) for j in jobs])
