@@ -64,6 +64,7 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             + "; phase portraits " + ", ".join(f"[{k}]({plots}/phase-system-{k}.png)" for k in SYSTEMS) + ".",
             "", f"![performance profile]({plots}/performance-profile.png)", "",
             f"![scaling families]({plots}/scaling.png)", "",
+            f"![libraries: coverage against rows, and what each costs in segments]({plots}/libraries.png)", "",
             f"![system 1 swing-up]({plots}/trajectory-system-1.png) ![system 1 phase]({plots}/phase-system-1.png)",
             "", README_END]
     start = text.index(README_START)

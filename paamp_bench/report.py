@@ -871,6 +871,79 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     return _save(fig, out_dir / "scaling.png")
 
 
+# the libraries a decomposition method builds (not the scaling family's subsets and larger budgets)
+LIBRARY_ROLES = ("default", "certified-band", "iris", "paper", "continuous")
+
+
+def plot_libraries(cells: pd.DataFrame, out_dir: Path) -> Path | None:
+    """Left: coverage of W_d against rows per polytope, one point per system and library (the libraries
+    issue aims at the top left: 95 % with at most 25 rows). Right: bnb's proved minimal l on each library
+    minus the direct-search l found on W_d without one (the decomposition's price in segments; a
+    timeout is drawn hollow at the last horizon proved infeasible plus one, a lower bound)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    bnb = cells[(cells.method == "bnb") & (cells.variant_label == "default")].set_index(["system", "library_role"])
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12.4, 4.4))
+    drawn = False
+    for i, role in enumerate(LIBRARY_ROLES):
+        facts = library_facts(role)
+        pts = []
+        for sid, f in facts.items():
+            st, cov = (f or {}).get("stats", {}), (f or {}).get("coverage", {})
+            if "rows_median" not in st or cov.get("coverage_of_W_d") is None:
+                continue
+            direct = ((read_direct(sid) or {}).get("scale_1") or {}).get("l")
+            r = bnb.loc[(sid, role)] if (sid, role) in bnb.index else None
+            pts.append((sid, st["rows_median"], cov["coverage_of_W_d"], direct, r))
+        if not pts:
+            continue
+        drawn = True
+        color = f"C{i}"
+        left.scatter([p[1] for p in pts], [100 * p[2] for p in pts], color=color, label=role, s=28)
+        for sid, rows, cov, _, _ in pts:
+            left.annotate(str(sid), (rows, 100 * cov), fontsize=7, xytext=(3, 2), textcoords="offset points")
+        for sid, _, cov, direct, r in pts:
+            if r is None or direct is None:
+                continue
+            solved = r.status == "solved" and pd.notna(r.l)
+            gap = (r.l if solved else _proved_infeasible_upto(r) + 1) - direct
+            right.scatter(100 * cov, gap + 0.08 * (i - 2), color=color, s=28,  # offset: roles apart
+                          facecolors=color if solved else "none", label=role if sid == pts[0][0] else None)
+    if not drawn:
+        plt.close(fig)
+        return None
+    left.axhline(95, color="grey", lw=0.8, ls="--")
+    left.axvline(25, color="grey", lw=0.8, ls="--")
+    left.set_xscale("log")
+    import matplotlib.ticker
+
+    left.set_xticks([20, 25, 30, 40, 50, 100, 200, 400])
+    left.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    left.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    left.set_xlim(20, None)
+    left.set_ylim(0, 100)
+    left.set_xlabel("rows per polytope (median, log)")
+    left.set_ylabel("coverage of W_d (%, held-out sample)")
+    left.set_title("libraries: coverage against rows; labels are systems; target top left of the dashes", fontsize=9)
+    right.set_xlabel("coverage of W_d (%)")
+    right.set_ylabel("bnb's proved l minus direct-search l (segments)")
+    right.set_title("what the library costs in segments (hollow: bnb timed out, a lower bound)", fontsize=9)
+    for ax in (left, right):
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    return _save(fig, out_dir / "libraries.png")
+
+
+def _proved_infeasible_upto(r) -> int:
+    """The largest horizon a bnb record proved infeasible (0 if none), from its per-horizon log."""
+    proved = [h["l"] for h in (r.per_horizon if isinstance(r.per_horizon, list) else [])
+              if isinstance(h, dict) and h.get("status") == "infeasible"]
+    return max(proved, default=0)
+
+
 def table_machines(frame: pd.DataFrame) -> pd.DataFrame:
     """Per machine of the current records: the methods it measured, its records, the dates and the median
     of its runs' calibration LP (ms)."""
@@ -927,11 +1000,14 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
     tr, ph = plot_trajectories(cells, plots), plot_phase(cells, facts, plots)
     pp = plot_performance_profile(every, plots)
     sc = plot_scaling(cells, plots)
+    lb = plot_libraries(cells, plots)
     parts += ["## Plots\n"]
     if pp:
         parts += [f"![performance profile](plots/{pp.name})\n"]
     if sc:
         parts += [f"![scaling families](plots/{sc.name})\n"]
+    if lb:
+        parts += [f"![libraries](plots/{lb.name})\n"]
     for a, b in zip(tr, ph):
         parts += [f"![{a.stem}](plots/{a.name}) ![{b.stem}](plots/{b.name})\n"]
     unstable = cells[~cells.stable]

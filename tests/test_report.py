@@ -93,6 +93,19 @@ def test_write_report_from_records_alone(handmade, tmp_path):
     assert (tmp_path / "plots" / "trajectory-system-3.png").stat().st_size > 10_000
     assert (tmp_path / "plots" / "phase-system-8.png").is_file()
     assert (tmp_path / "plots" / "performance-profile.png").is_file()
+    assert (tmp_path / "plots" / "libraries.png").stat().st_size > 10_000  # from the committed facts
+    assert "![libraries](plots/libraries.png)" in text
+
+
+def test_libraries_plot_reads_the_last_horizon_bnb_proved_infeasible():
+    """A bnb timeout is drawn at the horizon after the last one it proved infeasible (a lower bound on l)."""
+    from types import SimpleNamespace
+
+    from paamp_bench.report import _proved_infeasible_upto
+
+    log = [{"l": 1, "status": "infeasible"}, {"l": 2, "status": "infeasible"}, {"l": 3, "status": "timeout"}]
+    assert _proved_infeasible_upto(SimpleNamespace(per_horizon=log)) == 2
+    assert _proved_infeasible_upto(SimpleNamespace(per_horizon=None)) == 0
 
 
 def test_machines_table_splits_records_by_machine():
