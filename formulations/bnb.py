@@ -65,7 +65,18 @@ Structure the general solvers cannot see, each switchable:
   the prefix model, the objective changed in place) and drops every child j that a direction separates
   from B_r(j) (h_E(d) + h_{r,j}(-d) < 0: `BackwardHull.filter_children`); nodes fell 2591 -> 1634 there,
   and 1582 -> 505 on system 5.
-All six are sound: each removes only prefixes that no feasible plan of
+- `dominance` (16 directions; once the meet has started, so small trees pay nothing): a prefix with
+  r >= 2 segments left whose end-state set E lies inside the end-state set of a prefix already proved
+  dead with r segments left is dead too, since a completion depends only on the state it starts from
+  (`Dominance`: E's support values and maximisers in 16 directions, one LP each; containment proved by
+  weak duality against the dead prefix's inner hull, no LP per pair; dead prefixes are kept for every
+  horizon of the solve). Its support values also serve the child filter, which `filter_beyond` then
+  runs one segment further out (r = backward + 1, against B_3) at no LP more. Measured on the swing-up
+  (node and LP counts, deterministic): on the `paper` libraries system 1 4287 -> 387 nodes and 4613 ->
+  3332 LPs, system 2 8360 -> 514 and 6842 -> 4551, system 7 5531 -> 2408 and 17 924 -> 14 255; on the
+  default libraries nodes fall (system 1 1634 -> 453) but LPs stay or grow by up to 20 % (system 2
+  1210 -> 1455): the 16 support LPs of a node cost what the subtrees they prune would have.
+All eight are sound: each removes only prefixes that no feasible plan of
 length l extends (tests/test_formulations.py: a case that an unsound rule would cut,
 the `backward` and `forward` rules' polygons against exact projections, the proved plan inside
 every meet mask).
@@ -106,6 +117,7 @@ from dataclasses import dataclass
 
 import highspy
 import numpy as np
+from scipy.spatial import ConvexHull, QhullError
 
 from paamp_bench.builder import FormulationBuilder
 from paamp_bench.errors import InputError
@@ -308,17 +320,20 @@ class PrefixModel:
             self.h.deleteRows(extra, np.arange(r0, r0 + extra, dtype=np.int32))
         return self.status != highspy.HighsModelStatus.kInfeasible
 
-    def end_supports(self, prefix: list[int], C: np.ndarray) -> np.ndarray:
+    def end_supports(self, prefix: list[int], C: np.ndarray, points: bool = False):
         """max of c . omega_k over the prefix's LP for every row c of C (d . H(T): support values of the
         prefix's exact end-state set in directions d), +inf where a solve is not optimal (nothing may be
-        pruned by it). The costs change in place and are zeroed again after (every other solve is a
-        feasibility LP), so each solve starts from the previous one's basis."""
+        pruned by it). With `points`, also the maximisers' end states H(T) omega_k (len(C), 2), points of
+        the end-state set (nan where a solve is not optimal). The costs change in place and are zeroed
+        again after (every other solve is a feasibility LP), so each solve starts from the previous one's
+        basis."""
         self._sync(prefix)
         k, n = len(prefix) - 1, self.n
         cols = np.arange(k * n, (k + 1) * n, dtype=np.int32)
         self.h.changeObjectiveSense(highspy.ObjSense.kMaximize)
         self.h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)  # only the costs change
         values = np.full(len(C), np.inf)
+        ends = np.full((len(C), 2), np.nan)
         try:
             for d, c in enumerate(C):
                 self.h.changeColsCost(n, cols, c)
@@ -332,11 +347,13 @@ class PrefixModel:
                     self.h.setOptionValue("simplex_strategy", PRIMAL_SIMPLEX)
                 if self.h.getModelStatus() == highspy.HighsModelStatus.kOptimal:
                     values[d] = self.h.getInfo().objective_function_value
+                    if points:
+                        ends[d] = self.builder.HT @ np.asarray(self.h.getSolution().col_value)[k * n:]
         finally:
             self.h.setOptionValue("simplex_strategy", DUAL_SIMPLEX)
             self.h.changeColsCost(n, cols, self._zeros)
             self.h.changeObjectiveSense(highspy.ObjSense.kMinimize)
-        return values
+        return (values, ends) if points else values
 
     def plan(self, prefix: list[int], xf) -> np.ndarray | None:
         """The omegas (k, n) of the prefix's LP with H(T) omega_k = xf when it is solved to optimality
@@ -644,7 +661,7 @@ class BackwardHull:
         return self.h.getModelStatus() != highspy.HighsModelStatus.kInfeasible
 
     def filter_children(self, prefix: list[int], children: np.ndarray, r: int, prefixes: PrefixModel,
-                        count: int) -> np.ndarray:
+                        count: int, known: tuple | None = None) -> np.ndarray:
         """The children j whose B_r(j) the prefix's end-state set E may meet (the others cannot start a
         completion of r segments). E's support values are taken in `count` of the (even number of) backward
         directions, evenly spread (`PrefixModel.end_supports`, one LP each), and j goes when some direction
@@ -652,11 +669,15 @@ class BackwardHull:
         -d . x <= h_{r,j}(-d). Both are outer (E's values are LP optima, B_r's outer polygons), so the test is
         sound. Measured on the default libraries (swing-up): after the union test of `may_complete` passes,
         this test removes 1012 of 1020 children on system 1 with 16 directions (1019 with 64, as many as
-        one LP per child against its own B_2(j))."""
+        one LP per child against its own B_2(j)). `known` = (C, values): E's support values already taken
+        for the objective rows C (the `dominance` rule's), used when C is exactly the rows needed here."""
         D = len(self.directions)
         picked = np.unique(np.arange(min(count, D)) * D // min(count, D))
-        h_end = prefixes.end_supports(prefix, self.CT[picked])
-        self.stats["child_lps"] += len(picked)
+        if known is not None and np.array_equal(known[0], self.CT[picked]):
+            h_end = known[1]
+        else:
+            h_end = prefixes.end_supports(prefix, self.CT[picked])
+            self.stats["child_lps"] += len(picked)
         opposite = (picked + D // 2) % D
         keep = [not np.any(h_end + self.support(r, int(j))[opposite] < -1e-7) for j in children]
         return children[np.asarray(keep, dtype=bool)]
@@ -675,6 +696,80 @@ class BackwardHull:
             prefixes = self.prefixes
         self.stats["backward_node_lps"] += 1
         return prefixes.feasible(prefix, self.CT, c + 1e-7)
+
+
+class Dominance:
+    """The `dominance` rule: a prefix whose end-state set lies inside the end-state set of a prefix already
+    proved to have no completion by the same number r of further segments has none either.
+
+    Completions depend on the end state alone. If pi' . c were a plan (c: r segments from the state x that
+    pi' ends at) and x lay in E(pi), the end-state set of a dead prefix pi of k segments, then pi . c would
+    be a plan of k + r segments: c starts at x, which pi can end at; the mode-graph edge pi_k -> c_1 exists
+    since x is in X_f(S_pi_k) and in X_0(S_c_1); the distance rule and the meet's masks hold for every plan
+    of k + r segments. So E(pi') inside E(pi) proves pi' dead, in any horizon of the solve (the same xf).
+    A prefix is dead here when its subtree is exhausted with every leaf proved infeasible.
+
+    Containment is proved without an LP per pair. E(pi) contains I, the hull of the maximisers p_d of
+    d . x over E(pi) in `count` evenly spread unit directions d (LP optima: points of E(pi)), kept as its
+    facets a . x <= b. E(pi') lies in {x : d . x <= h_d} for its support values h_d in the same directions.
+    A facet normal a between neighbouring directions d_i, d_i+1 is alpha d_i + beta d_i+1 with alpha,
+    beta >= 0, so max over E(pi') of a . x <= alpha h_i + beta h_i+1 (weak duality); E(pi') is inside I
+    when that is at most b - MARGIN (1 + |b|) on every facet of I. Both sides come from LP optima, feasible
+    to HiGHS's primal tolerance (1e-7 on the rows); MARGIN = 1e-6 covers it. The facets of every dead
+    prefix with r segments left sit in one array, so a node's test is a few vectorised products."""
+
+    MARGIN = 1e-6
+
+    def __init__(self, HT: np.ndarray, count: int):
+        self.step = 2 * np.pi / count
+        angles = np.linspace(0, 2 * np.pi, count, endpoint=False)  # as BackwardHull's: its values are shared
+        self.directions = np.column_stack([np.cos(angles), np.sin(angles)])
+        self.C = self.directions @ HT
+        self.facets: dict[int, tuple] = {}  # r -> (rows used, [i, alpha, beta, b, owner] arrays, owners)
+        self.owners: dict[int, list] = {}  # r -> the dead prefixes whose hulls are kept, by owner index
+
+    def supports(self, prefix: list[int], prefixes: PrefixModel) -> tuple[np.ndarray, np.ndarray]:
+        """The prefix's end-state support values and maximisers in the directions (one LP each)."""
+        return prefixes.end_supports(prefix, self.C, points=True)
+
+    def dominated(self, r: int, h: np.ndarray):
+        """The first kept dead prefix with r segments left whose inner hull is proved to hold
+        {x : d . x <= h_d}, or None."""
+        if r not in self.facets or not np.all(np.isfinite(h)):
+            return None
+        used, (i, alpha, beta, b, owner), owners = self.facets[r]
+        i, alpha, beta, b, owner = i[:used], alpha[:used], beta[:used], b[:used], owner[:used]
+        outside = alpha * h[i] + beta * h[(i + 1) % len(h)] > b - self.MARGIN * (1.0 + np.abs(b))
+        inside = np.flatnonzero(np.bincount(owner[outside], minlength=owners) == 0)
+        return self.owners[r][inside[0]] if len(inside) else None
+
+    def add(self, r: int, points: np.ndarray, prefix=()) -> bool:
+        """Keep a dead prefix's inner hull I (from its maximisers) for prefixes with r segments left; False
+        when the points span no area (a degenerate hull: nothing is kept)."""
+        if not np.all(np.isfinite(points)):
+            return False
+        try:
+            hull = ConvexHull(points)
+        except QhullError:
+            return False
+        a, b = hull.equations[:, :2], -hull.equations[:, 2]
+        phi = np.mod(np.arctan2(a[:, 1], a[:, 0]), 2 * np.pi)
+        i = np.floor(phi / self.step).astype(np.int64) % len(self.directions)
+        d0, d1 = self.directions[i], self.directions[(i + 1) % len(self.directions)]
+        det = np.sin(self.step)  # d0 x d1
+        alpha = (a[:, 0] * d1[:, 1] - a[:, 1] * d1[:, 0]) / det
+        beta = (d0[:, 0] * a[:, 1] - d0[:, 1] * a[:, 0]) / det
+        used, arrays, owners = self.facets.get(r, (0, [np.zeros(0, dtype=np.int64)] + [np.zeros(0)] * 3
+                                                    + [np.zeros(0, dtype=np.int64)], 0))
+        new = (i, alpha, beta, b, np.full(len(b), owners, dtype=np.int64))
+        if used + len(b) > len(arrays[0]):  # grow by doubling: a node's test reads a prefix of each array
+            size = max(2 * len(arrays[0]), used + len(b), 256)
+            arrays = [np.concatenate([x[:used], np.zeros(size - used, dtype=x.dtype)]) for x in arrays]
+        for x, y in zip(arrays, new):
+            x[used:used + len(b)] = y
+        self.facets[r] = (used + len(b), arrays, owners + 1)
+        self.owners.setdefault(r, []).append(tuple(prefix))
+        return True
 
 
 @register
@@ -703,7 +798,14 @@ class BranchAndBound(Formulation):
                                               "meet, separated in this many of the directions (its support "
                                               "values, one LP each; 0 or an odd directions count: off)",
                minimum=0),
+        Option("filter_beyond", "bool", True, "with dominance and child_directions: filter the children of a "
+                                              "prefix backward + 1 segments short too, against their B_r, on "
+                                              "the end-state values the dominance rule took (no LP more)"),
         Option("forward_directions", "int", 32, "forward: support directions of each outer polygon", minimum=3),
+        Option("dominance", "int", 16, "once the meet has started, prune a prefix (r >= 2 segments left) whose "
+                                       "end-state set lies inside that of a prefix proved dead with r left: "
+                                       "support values and maximisers in this many directions, one LP each "
+                                       "(0: off)", minimum=0),
         Option("relax", "bool", False, "prune by the warm-started hull relaxation LP at every node"),
         Option("max_horizon", "int", 12, "largest horizon l swept (segments)", minimum=1),
         MIN_HORIZON,
@@ -718,6 +820,9 @@ class BranchAndBound(Formulation):
         if opts["backward"] > 0 and not opts["graph"]:
             raise InputError("bnb option backward > 0 needs graph=true (backward sets follow the mode graph's "
                              "edges to its goal polytopes): set backward=0 too")
+        if opts["dominance"] in (1, 2):
+            raise InputError(f"bnb option dominance={opts['dominance']}: a polygon needs at least 3 directions "
+                             "(0 turns the rule off)")
         if opts["forward"] > 0 and not opts["graph"]:
             raise InputError("bnb option forward > 0 needs graph=true (forward sets follow the mode graph's "
                              "edges from its start polytopes): set forward=0 too")
@@ -737,12 +842,15 @@ class BranchAndBound(Formulation):
                  "pruned_prefix": 0, "pruned_relaxation": 0, "backward_lps": 0, "backward_node_lps": 0,
                  "pruned_backward": 0, "forward_lps": 0, "meet_lps": 0, "meet_removed": 0, "horizons_by_meet": 0,
                  "deepened": 0, "pruned_dead": 0, "leaf_unproved": 0, "child_lps": 0,
-                 "pruned_children": 0, "support_pivots": 0}
+                 "pruned_children": 0, "support_pivots": 0, "dominance_lps": 0, "pruned_dominance": 0,
+                 "dead_kept": 0}
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
         hulls = BackwardHull(builder, sg, problem.xf, stats, opts["directions"], problem.x0, deadline,
                              opts["forward_directions"]) if opts["backward"] > 0 or opts["forward"] > 0 else None
         depth = 0  # forward polygons in use (0: none met yet), deepened on demand and shared by the horizons
+        # dead prefixes' end-state hulls, per segments left: valid in every horizon of this solve (same xf)
+        dominance = Dominance(builder.HT, opts["dominance"]) if opts["dominance"] >= 3 else None
         backward = hulls if opts["backward"] > 0 else None
         # a prefix's forward reachability from x0 depends on neither l nor xf: shared by the horizons of
         # this solve, and by later queries from the same x0 when a planner keeps the memory
@@ -773,7 +881,7 @@ class BranchAndBound(Formulation):
                         budget = hulls.deepen_cost(depth) // 4 if depth < min(opts["forward"], l - 1) else None
                     try:
                         solution = self._search(l, sg, opts, relax, problem, deadline, stats, prefix_ok, backward,
-                                                prefixes, alive, budget, dead)
+                                                prefixes, alive, budget, dead, dominance if depth else None)
                         break
                     except _Budget:  # a large tree: deepen the forward polygons, then search again
                         depth += 1
@@ -803,7 +911,8 @@ class BranchAndBound(Formulation):
                                               "infeasible: the horizons called infeasible are not proved"]))
         t_solve = clock.ms
         lps = stats["relaxation_lps"] + stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_lps"] \
-            + stats["backward_node_lps"] + stats["forward_lps"] + stats["meet_lps"] + stats["child_lps"]
+            + stats["backward_node_lps"] + stats["forward_lps"] + stats["meet_lps"] + stats["child_lps"] \
+            + stats["dominance_lps"]
         res = self.base_result(problem, status, settings, t_solve_ms=t_solve, t_build_ms=t_build,
                                nodes=stats["nodes"], lps=lps, message=message, per_horizon=per_horizon)
         res.settings["search_stats"] = stats
@@ -884,17 +993,21 @@ class BranchAndBound(Formulation):
     def _search(self, l: int, sg: "SearchGraph", opts: dict, relax, problem: Problem, deadline: float,
                 stats: dict, prefix_ok: dict, backward: "BackwardHull | None", prefixes: PrefixModel,
                 alive: dict[int, np.ndarray] | None = None, budget: int | None = None,
-                dead: set | None = None):
+                dead: set | None = None, dominance: Dominance | None = None):
         """Depth-first over prefixes of length <= l, segment k restricted to alive[k] where the `forward` rule
         gave one; the first feasible leaf's (sequence, omegas), or None. _Budget once the search has solved
         `budget` LPs. `dead` keeps the prefixes of this horizon proved to have no completion of l segments:
         every restriction the proof used (graph, distance, the masks, each a superset of what a plan of l
-        segments uses) is necessary, so the proof holds whatever masks a restart after deepening has."""
+        segments uses) is necessary, so the proof holds whatever masks a restart after deepening has. With
+        `dominance`, a node with r >= 2 segments left that passes its tests leaves a marker under its
+        children; the marker is popped once its subtree is exhausted, and the prefix is then dead (kept
+        unless a leaf below it ended unproved)."""
         x0, xf, dist = problem.x0, problem.xf, sg.dist
         stack: list[list[int]] = [[]]
         dead = set() if dead is None else dead
         def tree_lps() -> int:
-            return stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_node_lps"] + stats["child_lps"]
+            return stats["prefix_lps"] + stats["leaf_lps"] + stats["backward_node_lps"] + stats["child_lps"] \
+                + stats["dominance_lps"]
 
         lps_before = tree_lps()
         while stack:
@@ -903,6 +1016,12 @@ class BranchAndBound(Formulation):
             if budget is not None and tree_lps() - lps_before >= budget:
                 raise _Budget
             prefix = stack.pop()
+            if isinstance(prefix, tuple):  # a marker: the subtree of prefix[0] is exhausted
+                key, points, unproved = prefix
+                dead.add(key)
+                if stats["leaf_unproved"] == unproved and dominance.add(l - len(key), points, key):
+                    stats["dead_kept"] += 1
+                continue
             stats["nodes"] += 1
             if tuple(prefix) in dead:
                 stats["pruned_dead"] += 1
@@ -939,13 +1058,26 @@ class BranchAndBound(Formulation):
                 stats["pruned_backward"] += 1
                 dead.add(tuple(prefix))
                 continue
-            if near_end and k > 0 and l - k >= 2 and opts["child_directions"] and opts["directions"] % 2 == 0:
+            known = marker = None
+            if dominance is not None and k > 0 and l - k >= 2:
+                h_end, points = dominance.supports(prefix, prefixes)
+                stats["dominance_lps"] += len(h_end)
+                if dominance.dominated(l - k, h_end) is not None:
+                    stats["pruned_dominance"] += 1
+                    dead.add(tuple(prefix))
+                    continue
+                known, marker = (dominance.C, h_end), (tuple(prefix), points, stats["leaf_unproved"])
+            # one segment beyond the backward rule the dominance rule's values filter the children for free
+            beyond = known is not None and opts["filter_beyond"] and l - k == opts["backward"] + 1
+            if (near_end or beyond) and k > 0 and l - k >= 2 and opts["child_directions"] and opts["directions"] % 2 == 0:
                 # the prefix may end in the hull of its children's B_r but miss each of them
-                kept = backward.filter_children(prefix, children, l - k, prefixes, opts["child_directions"])
+                kept = backward.filter_children(prefix, children, l - k, prefixes, opts["child_directions"], known)
                 stats["pruned_children"] += len(children) - len(kept)
                 children = kept
                 if len(children) == 0:
                     dead.add(tuple(prefix))
+                    if marker is not None and dominance.add(l - k, marker[1], marker[0]):
+                        stats["dead_kept"] += 1
                     continue
             if relax is not None:
                 stats["relaxation_lps"] += 1
@@ -959,6 +1091,8 @@ class BranchAndBound(Formulation):
                 children = children[np.argsort(sg.overlap[prefix[-1], children], kind="stable")]
             else:
                 children = children[::-1]
+            if marker is not None:
+                stack.append(marker)
             for j in children:
                 stack.append(prefix + [int(j)])
         return None

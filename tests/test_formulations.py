@@ -523,3 +523,99 @@ def test_milp_time_limit_is_honest(libraries):
 def test_bad_method_options(name, opts, needle):
     with pytest.raises(InputError, match=needle):
         get_method(name).run(problem(handbuilt.two_step, options=opts))
+
+
+def _disc_points(count: int, radius: float = 1.0, centre=(0.0, 0.0)) -> np.ndarray:
+    angles = np.arange(count) * 2 * np.pi / count
+    return np.asarray(centre) + radius * np.column_stack([np.cos(angles), np.sin(angles)])
+
+
+def test_bnb_dominance_containment_known_answers_on_discs():
+    """`Dominance` on discs, where the answer is known in closed form. The unit disc's maximisers in 16
+    directions span a 16-gon of inradius cos(pi/16); a disc of radius rho about the same centre has the
+    support values rho, so its outer 16-gon (circumradius rho / cos(pi/16)) is inside exactly when
+    rho <= cos(pi/16)^2 = 0.96194 (less the margin). Off-centre discs and a degenerate hull likewise."""
+    from formulations.bnb import Dominance
+
+    dom = Dominance(np.eye(2), 16)
+    assert dom.add(3, _disc_points(16), (7, 8))
+    threshold = np.cos(np.pi / 16) ** 2
+    assert dom.dominated(3, np.full(16, threshold - 1e-5)) == (7, 8)
+    assert dom.dominated(3, np.full(16, threshold + 1e-5)) is None
+    assert dom.dominated(2, np.full(16, 0.1)) is None  # another number of segments left: nothing kept
+    shift = 0.2 * dom.directions[:, 0]  # support values of a disc about (0.2, 0): h_d = rho + 0.2 cos(angle)
+    assert dom.dominated(3, 0.5 + shift) == (7, 8)  # reaches 0.7 / cos(pi/16) = 0.714 at most
+    assert dom.dominated(3, 0.78 + shift) is None  # reaches past the 16-gon's inradius 0.981 toward +x
+    assert dom.dominated(3, np.r_[np.full(15, 0.1), np.inf]) is None  # an unsolved direction proves nothing
+    assert not dom.add(3, np.column_stack([np.linspace(0, 1, 16), np.linspace(0, 2, 16)]))  # no area
+    # a second hull (unit disc about (3, 0)) answers for a disc about (3, 0) that the first cannot hold
+    assert dom.add(3, _disc_points(16, centre=(3.0, 0.0)), (9,))
+    assert dom.dominated(3, 0.5 + 3.0 * dom.directions[:, 0]) == (9,)
+
+
+def test_bnb_dominance_prunes_only_prefixes_inside_a_dead_one(libraries):
+    """Every prefix the `dominance` rule prunes on system 1's default library (swing-up) has an end-state set
+    inside the dead prefix it names: the maximisers of 48 random directions over its exact end-state set
+    (fresh sequence LPs by scipy) each lie in the dead prefix's end-state set (a fresh LP with the end state
+    fixed there). The rule keeps the proved minimal l, with fewer nodes."""
+    from formulations import bnb
+
+    lib = libraries[1]
+    x0, xf = np.array([0.0, 0.0]), np.array([np.pi, 0.0])
+    pairs, last = [], {}
+    supports, dominated = bnb.Dominance.supports, bnb.Dominance.dominated
+
+    def record_supports(self, prefix, prefixes):
+        last["prefix"] = list(prefix)
+        return supports(self, prefix, prefixes)
+
+    def record_dominated(self, r, h):
+        owner = dominated(self, r, h)
+        if owner is not None:
+            pairs.append((last["prefix"], list(owner)))
+        return owner
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(bnb.Dominance, "supports", record_supports)
+        mp.setattr(bnb.Dominance, "dominated", record_dominated)
+        r = get_method("bnb").run(Problem(lib, x0, xf, time_limit=120))
+    off = get_method("bnb").run(Problem(lib, x0, xf, time_limit=120, options={"dominance": 0}))
+    assert r.status == off.status == "solved" and r.l == off.l and r.nodes < off.nodes
+    assert len(pairs) == r.settings["search_stats"]["pruned_dominance"] >= 3
+    builder = FormulationBuilder(lib)
+    HT, n = builder.HT, builder.n
+    rng = np.random.default_rng(1)
+    for pruned, owner in pairs:
+        # the same number of segments left, maybe in another horizon (owner shorter by the difference)
+        m = builder.sequence_lp(pruned, x0, None)
+        last_cols = slice((len(pruned) - 1) * n, len(pruned) * n)
+        m_owner = builder.sequence_lp(owner, x0, None)
+        A_owner = sp.vstack([m_owner.A, sp.hstack([sp.csr_matrix((2, (len(owner) - 1) * n)), sp.csr_matrix(HT)])])
+        for angle in rng.uniform(0, 2 * np.pi, 48):
+            c = np.zeros(m.A.shape[1])
+            c[last_cols] = -np.array([np.cos(angle), np.sin(angle)]) @ HT
+            A_ub, b_ub, A_eq, b_eq = _rows_for_linprog(m.A, m.row_lo, m.row_hi)
+            top = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=b_eq,
+                          bounds=list(zip(m.col_lo, m.col_hi)), method="highs")
+            assert top.status == 0
+            x = HT @ top.x[last_cols]
+            lo = np.concatenate([m_owner.row_lo, x - 1e-7])
+            hi = np.concatenate([m_owner.row_hi, x + 1e-7])
+            A_ub, b_ub, A_eq, b_eq = _rows_for_linprog(A_owner.tocsr(), lo, hi)
+            inside = linprog(np.zeros(A_owner.shape[1]), A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=b_eq,
+                             bounds=list(zip(m_owner.col_lo, m_owner.col_hi)), method="highs")
+            assert inside.status == 0, (pruned, owner, x)
+
+
+def _rows_for_linprog(A, lo, hi):
+    """lo <= A x <= hi as scipy's A_ub x <= b_ub and A_eq x = b_eq."""
+    A = sp.csr_matrix(A)
+    eq = np.isfinite(lo) & np.isfinite(hi) & (lo == hi)
+    up, down = np.isfinite(hi) & ~eq, np.isfinite(lo) & ~eq
+    A_ub = sp.vstack([A[up], -A[down]]).tocsr()
+    return A_ub, np.concatenate([hi[up], -lo[down]]), A[eq], lo[eq]
+
+
+def test_bnb_dominance_needs_a_polygon():
+    with pytest.raises(InputError, match="at least 3 directions"):
+        get_method("bnb").run(problem(handbuilt.loop_needed, options={"dominance": 2}))
