@@ -591,18 +591,18 @@ def test_bnb_dominance_prunes_only_prefixes_inside_a_dead_one(libraries):
         last_cols = slice((len(pruned) - 1) * n, len(pruned) * n)
         m_owner = builder.sequence_lp(owner, x0, None)
         A_owner = sp.vstack([m_owner.A, sp.hstack([sp.csr_matrix((2, (len(owner) - 1) * n)), sp.csr_matrix(HT)])])
+        A_ub, b_ub, A_eq, b_eq = _rows_for_linprog(m.A, m.row_lo, m.row_hi)  # the pruned prefix's rows
         for angle in rng.uniform(0, 2 * np.pi, 48):
             c = np.zeros(m.A.shape[1])
             c[last_cols] = -np.array([np.cos(angle), np.sin(angle)]) @ HT
-            A_ub, b_ub, A_eq, b_eq = _rows_for_linprog(m.A, m.row_lo, m.row_hi)
             top = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=b_eq,
                           bounds=list(zip(m.col_lo, m.col_hi)), method="highs")
             assert top.status == 0
             x = HT @ top.x[last_cols]
             lo = np.concatenate([m_owner.row_lo, x - 1e-7])
             hi = np.concatenate([m_owner.row_hi, x + 1e-7])
-            A_ub, b_ub, A_eq, b_eq = _rows_for_linprog(A_owner.tocsr(), lo, hi)
-            inside = linprog(np.zeros(A_owner.shape[1]), A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=b_eq,
+            o_ub, o_bub, o_eq, o_beq = _rows_for_linprog(A_owner.tocsr(), lo, hi)
+            inside = linprog(np.zeros(A_owner.shape[1]), A_ub=o_ub, b_ub=o_bub, A_eq=o_eq, b_eq=o_beq,
                              bounds=list(zip(m_owner.col_lo, m_owner.col_hi)), method="highs")
             assert inside.status == 0, (pruned, owner, x)
 
