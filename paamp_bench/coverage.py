@@ -130,3 +130,45 @@ def read_direct(system_id: int) -> dict | None:
     except (OSError, ValueError):
         return None
 
+
+
+# ---- the continuous-time ceiling ---------------------------------------------------------------------
+CEILING_TIMES = 2001
+
+
+def ceiling_path(system_id: int) -> Path:
+    """Where `write_ceiling` stores a system's continuous-time ceiling."""
+    return REFERENCE_DIR / f"system-{system_id}-ceiling.json"
+
+
+def continuous_share(system: System, pts: np.ndarray, times: int = CEILING_TIMES) -> float:
+    """Fraction of the points with |u(t)| <= u_max at `times` uniform times on [0, T]. A point that fails
+    at one of them is outside {omega : |u(t, omega)| <= u_max for all t}, so on a uniform sample of W_d
+    this is an upper bound (up to the sample's error) on the share of W_d that any library proved for
+    all t can cover."""
+    seg, t = system.segment, np.linspace(0.0, system.T, times)
+    Q, G = seg.q_rows(t), seg.qdd_rows(t)
+    p = seg.pendulum
+    ok = np.empty(len(pts), dtype=bool)
+    for start in range(0, len(pts), 500):
+        x = pts[start:start + 500]
+        u = p.inertia * (x @ G.T) + p.gravity_torque * np.sin(x @ Q.T)
+        ok[start:start + 500] = np.abs(u).max(axis=1) <= system.u_max * (1.0 + 1e-12)
+    return float(ok.mean())
+
+
+def write_ceiling(system: System, times: int = CEILING_TIMES) -> Path:
+    """Store the continuous-time ceiling of the committed reference samples (all, near x0, near xf)."""
+    ref = load_reference(system)
+    facts = {"system": system.id, "grid_times": int(times), "reference_points": int(len(ref["all"])),
+             **{f"share_{region}": continuous_share(system, ref[region], times) for region in REGIONS}}
+    path = ceiling_path(system.id)
+    return atomic_write(path, json.dumps(facts, indent=1) + "\n")
+
+
+def read_ceiling(system_id: int) -> dict | None:
+    """The stored continuous-time ceiling of a system, or None."""
+    try:
+        return json.loads(ceiling_path(system_id).read_text())
+    except (OSError, ValueError):
+        return None

@@ -481,7 +481,7 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
     elif method == "ellipsoid-band":
         settings, seeding = BandSettings(), SeedingSettings(**ELLIPSOID_BAND_SEEDING)
     else:
-        settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier")
+        settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier", contain_seed=True)
         seeding = SeedingSettings(**CONTINUOUS_BAND_SEEDING)
     if max_polytopes is not None:  # a larger (or smaller) budget of the same method: the library-size family
         seeding = replace(seeding, max_polytopes=int(max_polytopes))

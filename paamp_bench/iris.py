@@ -399,6 +399,10 @@ class BandSettings:
     times: int = 0  # 0: band rows at the d samples; J > 1: at J uniform times on [0, T], proved for all t
     margin_rounds: int = 4  # continuous mode: rebuilds with the margins the interpolation bound asks for
     mvie: str = "clarabel"  # the MVIE solver: "clarabel" (`mvie`) or "barrier" (`mvie_barrier`), same optimum
+    # keep the seed inside: every interval holds q_k(seed) and a candidate that cuts the seed off is refused,
+    # so a region cannot drift onto one already grown (IRIS's own rule; without it 27-57 % of the committed
+    # continuous regions left their seeds and piled onto the same few large regions)
+    contain_seed: bool = False
 
 
 def band_times(system: System, settings: BandSettings) -> np.ndarray:
@@ -450,11 +454,21 @@ def prune_rows(system: System, A: np.ndarray, b: np.ndarray, candidates: np.ndar
 
 def _grow_band(system: System, seed: np.ndarray, settings: BandSettings, times: np.ndarray, margin):
     """IRIS's alternation with band rows (see `band_region`); returns (iterations, A, b, centre, B) or None."""
+    seed = np.asarray(seed, float)
     h = system.segment.q_rows(times)
-    q_seed = h @ np.asarray(seed, float)
+    q_seed = h @ seed
+
+    def grown(lo, hi):
+        if settings.contain_seed:
+            lo, hi = np.minimum(lo, q_seed), np.maximum(hi, q_seed)
+        cand = _grown(system, lo, hi, times, margin, settings.mvie)
+        if cand is None or (settings.contain_seed and np.any(cand[1] @ seed > cand[2] + 1e-9)):
+            return None
+        return cand
+
     best = None
     for w in settings.start_widths:
-        cand = _grown(system, q_seed - w, q_seed + w, times, margin, settings.mvie)
+        cand = grown(q_seed - w, q_seed + w)
         if cand is not None and (best is None or cand[0] > best[0]):
             best = cand
     if best is None:
@@ -464,7 +478,7 @@ def _grow_band(system: System, seed: np.ndarray, settings: BandSettings, times: 
         start = best
         mid, half = h @ start[3], np.linalg.norm(h @ start[4], axis=1)
         for s in settings.scales:
-            cand = _grown(system, mid - s * half, mid + s * half, times, margin, settings.mvie)
+            cand = grown(mid - s * half, mid + s * half)
             if cand is not None and cand[0] > best[0]:
                 best = cand
         if best[0] - start[0] < np.log1p(settings.tol):
@@ -617,6 +631,11 @@ def iris_library(system: System, seed: int = 0, settings: IrisSettings | BandSet
     settings = settings or IrisSettings()
     seeding = seeding or SeedingSettings()
     pools = seed_pools(system, seed, seeding)
+    if isinstance(settings, BandSettings) and settings.times and settings.contain_seed:
+        # a region must hold its seed at every band time, so the seed needs the torque margin there too
+        times = band_times(system, settings)
+        limit = seeding.seed_torque_fraction * system.u_max
+        pools = {k: v[np.abs(system.segment.torque(v, times)).max(axis=-1) <= limit] for k, v in pools.items()}
     covered = {k: np.zeros(len(v), dtype=bool) for k, v in pools.items()}
     tried = {k: np.zeros(len(v), dtype=bool) for k, v in pools.items()}
     rng = np.random.default_rng([seed, system.id, 7])

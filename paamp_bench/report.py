@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .coverage import read_direct
+from .coverage import read_ceiling, read_direct
 from .errors import InputError
 from .fsutil import atomic_write
 from .library import library_path, read_facts
@@ -116,6 +116,8 @@ def table_systems(facts: dict[int, dict | None]) -> pd.DataFrame:
                "m (polytopes)": st.get("m", "facts missing"), "build (s)": st.get("build_seconds")}
         for key, label in (("scale_1", "direct-search l"), ("scale_0.9", "direct-search l at 0.9 u_max")):
             row[label] = (direct.get(key) or {}).get("l", "")
+        ceiling = read_ceiling(sid) or {}
+        row["W_d within u_max for all t (grid)"] = _fmt(ceiling.get("share_all"), 4)
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -991,7 +993,11 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
              "`direct-search l`: the fewest segments of a swing-up found directly on W_d, with no library "
              "(multi-start SLSQP over all segments' parameters, torque at the samples <= u_max, resp. 0.9 "
              "u_max; `python -m paamp_bench direct`): an upper bound on the true minimal horizon, beside "
-             "which a library's proved minimal l shows what the decomposition costs.\n",
+             "which a library's proved minimal l shows what the decomposition costs. `W_d within u_max "
+             "for all t (grid)`: the share of the held-out reference sample of W_d whose torque stays within "
+             "u_max at 2001 uniform times on [0, T] (`coverage.write_ceiling`); a point that fails there is "
+             "outside every library proved for all t, so this bounds what the `continuous` library can "
+             "cover (up to the sample's error, about 0.002).\n",
              _md(table_systems(facts)), ""]
     for key, title, note in SECTIONS:
         parts += _section(title, note, t[key])

@@ -224,15 +224,17 @@ def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel():
 def test_continuous_region_is_proved_for_all_t_by_its_own_margins():
     """One `continuous-band` region (barrier MVIE): the bound the growth loop proves from its margins is
     `certify.continuous_bound` of the band's own bounds u_max - mu_j at the 41 times, below u_max; the
-    exact oracle at those times stays within u_max - mu_j; and the MVIE lies inside."""
+    exact oracle at those times stays within u_max - mu_j; the MVIE lies inside, and so does the seed."""
     from paamp_bench.certify import continuous_bound, exact_torque_range
     from paamp_bench.decompose import CONTINUOUS_BAND_TIMES, DecomposeSettings, seed_omegas
     from paamp_bench.iris import BandSettings, band_region, band_times
 
     s = get_system(7)
     seeds, _ = seed_omegas(s, DecomposeSettings())
-    settings = BandSettings(iterations=3, times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier")
-    r = band_region(s, seeds[len(seeds) // 2], settings)
+    settings = BandSettings(iterations=3, times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier", contain_seed=True)
+    seed = seeds[len(seeds) // 2]
+    r = band_region(s, seed, settings)
+    assert np.all(r["A"] @ seed <= r["b"] + 1e-9)
     times = band_times(s, settings)
     bound, _ = continuous_bound(s, r["A"], r["b"], times, s.u_max - r["margins"] + 1e-9)
     assert r["continuous_bound"] == pytest.approx(bound, abs=1e-12) and bound <= s.u_max
@@ -240,6 +242,25 @@ def test_continuous_region_is_proved_for_all_t_by_its_own_margins():
     assert np.all(np.maximum(exact.u_hi, -exact.u_lo) <= s.u_max - r["margins"] + 1e-7)
     d, B = r["centre"], r["B"]
     assert np.all(np.linalg.norm(r["A"] @ B, axis=1) + r["A"] @ d <= r["b"] + 1e-9)
+
+def test_contain_seed_keeps_each_region_on_its_seed():
+    """`contain_seed`: the first three committed default-library regions of system 7 that lost their
+    seed while growing (ellipsoid-band, no containment) are regrown from the same seeds; without the
+    rule they lose it again, with it each region holds its seed, and the band rows still hold the
+    exact torque range within u_max at the samples."""
+    from paamp_bench.iris import BandSettings, band_region
+
+    lib = load_library(library_path(7, "default"), 7)
+    lost = [i for i, ((A, b), seed) in enumerate(zip(lib.polytopes(), lib.seeds)) if np.any(A @ seed > b + 1e-9)]
+    assert len(lost) >= 3
+    for i in lost[:3]:
+        seed = lib.seeds[i]
+        free, kept = (band_region(lib.system, seed, BandSettings(iterations=3, prune=False, contain_seed=c))
+                      for c in (False, True))
+        assert np.any(free["A"] @ seed > free["b"] + 1e-9)
+        assert np.all(kept["A"] @ seed <= kept["b"] + 1e-9)
+        assert fast_torque_range(lib.system, kept["A"], kept["b"])[0].worst <= lib.system.u_max + 1e-9
+
 
 @pytest.mark.parametrize("sid", sorted(SYSTEMS))
 def test_iris_library_is_the_committed_one_and_sound(sid):

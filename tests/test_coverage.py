@@ -63,3 +63,22 @@ def test_coverage_agrees_with_an_independent_box_sample(libraries):
     se = np.hypot(cov["coverage_of_W_d_se"], box["coverage_se"])
     assert abs(cov["coverage_of_W_d"] - box["coverage_of_W_d"]) < 4 * se
     assert 0 < cov["coverage_near_x0"] <= 1 and 0 < cov["coverage_near_xf"] <= 1
+
+
+def test_continuous_share_agrees_with_the_model_and_with_the_continuous_proof(rng):
+    """`coverage.continuous_share` against the segment model's own torque on the same 2001-time grid
+    (an independent code path) on reference points; points drawn inside the continuous library, which
+    is proved within u_max for every t, all pass; the committed ceiling is the one recomputed."""
+    from paamp_bench.coverage import CEILING_TIMES, continuous_share, load_reference, read_ceiling
+    from paamp_bench.library import library_path, load_library, sample_polytope
+
+    s = SYSTEMS[7]
+    pts = load_reference(s)["all"][:600]
+    t = np.linspace(0.0, s.T, CEILING_TIMES)
+    direct = np.mean([np.abs(s.segment.torque(p, t)).max() <= s.u_max * (1 + 1e-12) for p in pts])
+    assert continuous_share(s, pts) == pytest.approx(direct, abs=1e-15) and direct < 1.0
+    lib = load_library(library_path(7, "continuous"), 7)
+    inside = np.vstack([sample_polytope(*lib.polytope(i), 40, rng, lib.centres[i]) for i in range(0, lib.m, 20)])
+    assert continuous_share(s, inside) == 1.0
+    stored = read_ceiling(7)
+    assert stored["share_all"] == continuous_share(s, load_reference(s)["all"], stored["grid_times"])
