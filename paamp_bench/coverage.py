@@ -131,7 +131,6 @@ def read_direct(system_id: int) -> dict | None:
         return None
 
 
-
 # ---- the continuous-time ceiling ---------------------------------------------------------------------
 CEILING_TIMES = 2001
 
