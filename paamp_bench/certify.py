@@ -474,6 +474,39 @@ def own_lines(A: np.ndarray, S: np.ndarray, tol: float = 1e-10) -> list[tuple[np
     return out
 
 
+def band_lines(system: System, lp: PolytopeLP, S: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Four certificate lines of P at one time, by four LPs with their multipliers: P's exact q range
+    [lo, hi] (supports of +-h) and the supports of +-(m l^2 qdd + m g l alpha q), alpha the sine's chord
+    slope on [lo, hi]. Their parallelogram holds P's shadow, and the torque on it is within the band
+    bound m g l (max - min of sin q - alpha q on [lo, hi]) of its two supports: what a band polytope's
+    rows prove at that time when `remove_redundant` dropped some of them as implied by other times."""
+    p = system.pendulum
+    lines = []
+    hi, y_hi, _ = _support_with_duals(lp, S[0])
+    lo_neg, y_lo, _ = _support_with_duals(lp, -S[0])
+    lines += [(np.array([1.0, 0.0]), y_hi), (np.array([-1.0, 0.0]), y_lo)]
+    alpha = float(chord_slope(-lo_neg, hi))
+    d = np.array([p.gravity_torque * alpha, p.inertia])
+    scale = np.linalg.norm(d)
+    for sign in (1.0, -1.0):
+        _, y, _ = _support_with_duals(lp, sign * (S.T @ d))
+        lines.append((sign * d / scale, y / scale))
+    return lines
+
+
+def needed_bounds(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Per time t_j, the bound on max |u| over P at t_j that keeps `continuous_bound` within u_max:
+    u_max minus the larger interpolation term D^2/8 max|u''| of the two intervals at t_j (the margin a
+    continuous-time region was built with covers it, so its band rows, and the exact shadow, meet it).
+    u_max at every time if `times` do not span [0, T] (no continuous-time claim)."""
+    times = np.asarray(times, dtype=float)
+    if times[0] > 1e-12 or abs(times[-1] - system.T) > 1e-12:
+        return np.full(len(times), system.u_max)
+    terms = continuous_bound(system, A, b, times, np.zeros(len(times)))[1]
+    adjacent = np.maximum(np.concatenate([terms[:1], terms]), np.concatenate([terms, terms[-1:]]))
+    return system.u_max - adjacent
+
+
 def _lines_worst(system: System, lines, subset) -> float:
     """max |u| over the polygon of the certificate lines in `subset` (inf if it is unbounded)."""
     from .certificate import lines_to_vertices, polygon_torque_range, positively_spanning
@@ -491,7 +524,9 @@ def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.n
                        prune: bool = True, own_rows: bool = False) -> list[tuple[float, np.ndarray, float, np.ndarray]]:
     """Certificate lines of one polytope, per time: if `own_rows`, the polytope's own rows in that time's
     plane (`own_lines`) when they alone prove |u| <= u_max there (a band polytope's construction bound,
-    no LP); else the edges of its exact shadow (their
+    no LP), else those rows with `band_lines` (four LPs) when together they prove the bound
+    `needed_bounds` asks at that time (so the continuous-time bound still holds); else the edges of its
+    exact shadow (their
     outward normals, offsets and LP multipliers), then, if `prune`, fewer lines while the polygon stays
     bounded and keeps three quarters of its torque slack (every second line at once while that works,
     then one by one). Returns (t, normal, offset, y) per line."""
@@ -499,8 +534,8 @@ def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.n
     times = seg.sample_times if times is None else np.asarray(times, dtype=float)
     lp = PolytopeLP(A, b)
     box = np.maximum(np.abs(system.box_lower), np.abs(system.box_upper))
-    out = []
-    for t, h, g in zip(times, seg.q_rows(times), seg.qdd_rows(times)):
+    out, needed = [], None
+    for j, (t, h, g) in enumerate(zip(times, seg.q_rows(times), seg.qdd_rows(times))):
         S = np.vstack([h, g])
 
         def as_line(nu, y):
@@ -512,6 +547,13 @@ def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.n
         if own and _lines_worst(system, own, range(len(own))) <= system.u_max:
             out += [(float(t), nu, c, y) for nu, c, y in own]  # the polytope's own rows prove it: no LP
             continue
+        if own_rows:  # four LPs before the whole shadow (40-100): P's band at this time
+            band = own + [as_line(nu, y) for nu, y in band_lines(system, lp, S)]
+            if needed is None:
+                needed = needed_bounds(system, A, b, times)
+            if _lines_worst(system, band, range(len(band))) <= needed[j]:
+                out += [(float(t), nu, c, y) for nu, c, y in band]
+                continue
         lines = [as_line(nu, y) for nu, y in shadow_lines(A, b, S, lp)]
 
         def worst(subset):

@@ -190,7 +190,12 @@ def cmd_certify(args) -> int:
         lib.save(path)  # save re-checks it; A, b and row_start (the library's sha256) are unchanged
     facts = read_facts(path)
     if facts is not None:
-        write_facts(lib, dict(facts, certificate_seconds=seconds))
+        facts = dict(facts, certificate_seconds=seconds)
+        if not args.time_only and "continuous_bound" in facts:  # a new certificate proves its own bound for all t
+            from .decompose import continuous_facts
+
+            facts["continuous_bound"] = continuous_facts(lib)
+        write_facts(lib, facts)
     bound = lib.proven_bounds
     times = len(set(lib.certificate.cert_time.tolist()))
     print(f"{path}: {lib.m} polytopes certified at {times} times "

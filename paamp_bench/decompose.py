@@ -560,7 +560,7 @@ def uncut_audit(system: System, seed: int = 0, settings: DecomposeSettings | Non
     return _uncut_summary(rows, points)
 
 
-def _continuous_facts(library: PolytopeLibrary) -> dict:
+def continuous_facts(library: PolytopeLibrary) -> dict:
     """What the stored certificate proves for every t in [0, T] (`certify.continuous_bound`)."""
     from .certify import library_continuous_bounds
 
@@ -601,7 +601,7 @@ def write_library_facts(library: PolytopeLibrary, samples: int = 100_000, audit:
     elif old and "torque_audit" in old:
         facts["torque_audit"] = old["torque_audit"]  # the same library: its audit still holds
     keep = not audit and old and "continuous_bound" in old
-    facts["continuous_bound"] = old["continuous_bound"] if keep else _continuous_facts(library)
+    facts["continuous_bound"] = old["continuous_bound"] if keep else continuous_facts(library)
     if library.meta.get("method") == "paper":  # the same seeds, before step 4: from the build, else redone
         kept = not audit and old and "uncut_audit" in old
         facts["uncut_audit"] = (library.meta["uncut_audit"] if "uncut_audit" in library.meta else

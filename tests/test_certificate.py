@@ -408,6 +408,39 @@ def test_own_lines_are_exact_certificate_lines():
     assert proved >= 1  # the band's own rows prove some samples without any LP
 
 
+def test_band_lines_prove_the_times_own_rows_leave_open_and_bound_the_exact_range():
+    """On a committed continuous-time polytope at a time where its own rows do not prove |u| <= u_max
+    (`remove_redundant` dropped band rows that other times imply), `band_lines` gives four exact
+    certificate lines (A^T y = S^T nu, y >= 0, b^T y the support) whose polygon contains the exact
+    shadow: its torque range holds the exact oracle's, and, with the own rows, it proves the time."""
+    from paamp_bench.certify import _lines_worst, band_lines, exact_torque_range, own_lines
+    from paamp_bench.lp import PolytopeLP
+
+    lib = load_library(library_path(4, "continuous"), 4)
+    times = np.asarray(lib.meta["certified_times"], dtype=float)
+    seg, u_max = lib.system.segment, lib.system.u_max
+    opened = 0
+    for i in range(0, lib.m, 40):
+        A, b = lib.polytope(i)
+        lp = PolytopeLP(A, b)
+        for t, h, g in zip(times, seg.q_rows(times), seg.qdd_rows(times)):
+            S = np.vstack([h, g])
+            own = [(nu, float(b @ y)) for nu, y in own_lines(A, S)]
+            if own and _lines_worst(lib.system, own, range(len(own))) <= u_max:
+                continue
+            opened += 1
+            band = band_lines(lib.system, lp, S)
+            for nu, y in band:
+                assert np.all(y >= 0) and np.linalg.norm(A.T @ y - S.T @ nu) <= 1e-8 * np.linalg.norm(y)
+            lines = [(nu, float(b @ y)) for nu, y in band]
+            alone = _lines_worst(lib.system, lines, range(4))
+            exact = exact_torque_range(lib.system, A, b, np.array([t]), lp=lp)
+            assert alone >= exact.worst - 1e-7  # an outer polygon: never below the truth
+            both = own + lines
+            assert _lines_worst(lib.system, both, range(len(both))) <= u_max
+    assert opened >= 5  # the case exists in the committed library (not a test that cannot fail)
+
+
 def _dense_torque(system, omegas: np.ndarray, count: int) -> np.ndarray:
     """|u| of each omega at `count` uniform times on [0, T] (the model's rows, numpy only)."""
     seg = system.segment
