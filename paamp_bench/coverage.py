@@ -31,27 +31,68 @@ def _end_state(system: System, omega: np.ndarray) -> np.ndarray:
     return omega @ system.segment.HT.T
 
 
-def reference_sample(system: System, count: int, region: str = "all", seed: int = REFERENCE_SEED,
-                     batch: int = 1_000_000) -> tuple[np.ndarray, int]:
-    """(count uniform points of W_d in the region, box points drawn), by exact rejection."""
-    if region not in REGIONS:
-        raise InputError(f"region {region!r}: one of {REGIONS}")
-    rng = np.random.default_rng([seed, system.id, REGIONS.index(region)])
+def _region_box(system: System, region: str) -> tuple[np.ndarray, np.ndarray]:
+    """The box a region's points are drawn from (the start-state sub-box for x0, the end-velocity one
+    for xf; the end angle is rejected in `_batch_points`)."""
     lo, hi = system.box_lower.copy(), system.box_upper.copy()
     if region == "x0":  # the start state (q0, c_0) is the first two coordinates: a sub-box, still uniform
         lo[:2] = np.maximum(lo[:2], np.asarray(X0_DEFAULT) - NEAR)
         hi[:2] = np.minimum(hi[:2], np.asarray(X0_DEFAULT) + NEAR)
     if region == "xf":  # the end velocity is c_{n-2}; the end angle is rejected below
         lo[-1], hi[-1] = max(lo[-1], XF_DEFAULT[1] - NEAR[1]), min(hi[-1], XF_DEFAULT[1] + NEAR[1])
-    kept, drawn = [], 0
-    while sum(len(k) for k in kept) < count:
-        pts = lo + (hi - lo) * rng.random((batch, system.n))
-        drawn += batch
-        pts = pts[_may_be_feasible(system, pts)]
-        ok = system.feasible(pts)  # the exact membership test decides, on the few points left
-        if region == "xf":
-            ok &= np.abs(_end_state(system, pts)[:, 0] - XF_DEFAULT[0]) <= NEAR[0]
-        kept.append(pts[ok])
+    return lo, hi
+
+
+def _batch_points(system: System, region: str, seed: int, index: int, batch: int) -> np.ndarray:
+    """The points of W_d in the region among box batch number `index` of the seed's stream. The stream
+    is PCG64's, one 64-bit draw per coordinate, so batch `index` starts `index * batch * n` draws in
+    (`advance`): any process draws exactly the batch a single sequential loop would."""
+    rng = np.random.default_rng([seed, system.id, REGIONS.index(region)])
+    rng.bit_generator.advance(index * batch * system.n)
+    lo, hi = _region_box(system, region)
+    pts = rng.random((batch, system.n))
+    pts *= hi - lo  # in place: the same products and sums as lo + (hi - lo) * r, without two copies
+    pts += lo
+    pts = pts[_may_be_feasible(system, pts)]
+    ok = system.feasible(pts)  # the exact membership test decides, on the few points left
+    if region == "xf":
+        ok &= np.abs(_end_state(system, pts)[:, 0] - XF_DEFAULT[0]) <= NEAR[0]
+    return pts[ok]
+
+
+def _batch_job(args) -> np.ndarray:
+    system_id, region, seed, index, batch = args
+    from .systems import get_system
+
+    return _batch_points(get_system(system_id), region, seed, index, batch)
+
+
+def reference_sample(system: System, count: int, region: str = "all", seed: int = REFERENCE_SEED,
+                     batch: int = 1_000_000, workers: int = 1) -> tuple[np.ndarray, int]:
+    """(count uniform points of W_d in the region, box points drawn), by exact rejection of box batches
+    in stream order; with `workers` > 1 the batches are drawn `workers` at a time in processes, and the
+    sample (and the count drawn) is the same, bit for bit."""
+    if region not in REGIONS:
+        raise InputError(f"region {region!r}: one of {REGIONS}")
+    kept, drawn, index = [], 0, 0
+    pool = None
+    if workers > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=workers)
+    try:
+        while sum(len(k) for k in kept) < count:
+            jobs = [(system.id, region, seed, index + i, batch) for i in range(4 * workers if pool else 1)]
+            found = list(pool.map(_batch_job, jobs)) if pool else [_batch_points(system, *jobs[0][1:])]
+            index += len(jobs)
+            for pts in found:  # in stream order, stopping where the sequential loop stops
+                if sum(len(k) for k in kept) >= count:
+                    break
+                kept.append(pts)
+                drawn += batch
+    finally:
+        if pool:
+            pool.shutdown()
     return np.vstack(kept)[:count], drawn
 
 
@@ -64,8 +105,11 @@ def _may_be_feasible(system: System, pts: np.ndarray, slack: float = 1e-9) -> np
     seg = system.segment
     inertia, gravity = seg.pendulum.inertia, seg.pendulum.gravity_torque
     limit = system.u_max * (1.0 + slack)
-    alive = np.arange(len(pts))
-    for k in np.argsort(-np.abs(seg.sample_qdd_rows).sum(axis=1)):  # the most restrictive times first
+    order = np.argsort(-np.abs(seg.sample_qdd_rows).sum(axis=1))  # the most restrictive times first
+    # first |m l^2 qdd| <= u_max + m g l at the most restrictive time (|sin| <= 1): no sine, no copy of
+    # the whole batch, and it already rejects nearly all of the box
+    alive = np.flatnonzero(np.abs(inertia * (pts @ seg.sample_qdd_rows[order[0]])) <= limit + gravity)
+    for k in order:
         sub = pts[alive]
         u = inertia * (sub @ seg.sample_qdd_rows[k]) + gravity * np.sin(sub @ seg.sample_q_rows[k])
         alive = alive[np.abs(u) <= limit]

@@ -297,7 +297,9 @@ def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float 
             V = Ak @ B
             tau = bk - Ak @ d
             q = tau * tau - np.einsum("ia,ia->i", V, V)
-            Gi = np.hstack([np.einsum("iak,ia->ik", M, V), tau[:, None] * Ak]) * (2.0 / q)[:, None]
+            # M_i^T V_i entry (r, c): a_r V_c + a_c V_r off the diagonal, a_r V_r on it (M's two nonzeros)
+            MtV = Ak[:, cols] * V[:, rows] + np.where(diag, 0.0, Ak[:, rows] * V[:, cols])
+            Gi = np.hstack([MtV, tau[:, None] * Ak]) * (2.0 / q)[:, None]
             grad = Gi.sum(axis=0)
             grad[:p] -= t * np.where(diag, 1.0, 2.0) * Binv[rows, cols]  # d log det B / d beta
             H = Gi.T @ Gi
@@ -603,14 +605,17 @@ def _region_job(args):
     return grow(get_system(system_id), seed, settings)
 
 
-def seed_pools(system: System, seed: int, seeding: SeedingSettings) -> dict[str, np.ndarray]:
+def seed_pools(system: System, seed: int, seeding: SeedingSettings, workers: int = 1) -> dict[str, np.ndarray]:
     """The seed samples of W_d (all, near x0, near xf), drawn with the build seed, so disjoint from the
-    held-out reference sample (`coverage.REFERENCE_SEED`); only points with a torque margin are kept."""
+    held-out reference sample (`coverage.REFERENCE_SEED`); only points with a torque margin are kept.
+    Drawn in box batches of 50 000 on `workers` processes: the same points as one process (the batch
+    size changes only how many box points are counted as drawn), about 2x faster on 2 cores, where
+    batches of 10^6 points gained nothing (the draw is memory-bound)."""
     from .coverage import reference_sample
 
     pools = {}
     for region, count in (("all", seeding.pool_all), ("x0", seeding.pool_near), ("xf", seeding.pool_near)):
-        pts, _ = reference_sample(system, count, region, seed=seed)
+        pts, _ = reference_sample(system, count, region, seed=seed, batch=50_000, workers=workers)
         pools[region] = pts[system.segment.max_abs_torque(pts) <= seeding.seed_torque_fraction * system.u_max]
     return pools
 
@@ -630,7 +635,7 @@ def iris_library(system: System, seed: int = 0, settings: IrisSettings | BandSet
 
     settings = settings or IrisSettings()
     seeding = seeding or SeedingSettings()
-    pools = seed_pools(system, seed, seeding)
+    pools = seed_pools(system, seed, seeding, workers)
     if isinstance(settings, BandSettings) and settings.times and settings.contain_seed:
         # a region must hold its seed at every band time, so the seed needs the torque margin there too
         times = band_times(system, settings)

@@ -41,6 +41,20 @@ def test_cascade_filter_keeps_every_point_of_w_d_and_the_sample_unchanged(system
     assert np.array_equal(new[0], old[0]) and new[1] == old[1]
 
 
+def test_committed_reference_is_redrawn_bit_for_bit_by_parallel_batches_of_any_size():
+    """The committed reference sample (drawn by one process in batches of 10^6) is the first points of
+    its stream: two processes drawing batches of 50 000 by PCG64's `advance` give the same points, bit
+    for bit, as one process with the same small batches."""
+    from paamp_bench.coverage import REFERENCE_SEED
+
+    s = SYSTEMS[3]
+    committed = load_reference(s)["all"][:300]
+    one = reference_sample(s, 300, "all", seed=REFERENCE_SEED, batch=50_000)
+    two = reference_sample(s, 300, "all", seed=REFERENCE_SEED, batch=50_000, workers=2)
+    assert np.array_equal(one[0], committed) and np.array_equal(two[0], committed)
+    assert one[1] == two[1] and one[1] % 50_000 == 0
+
+
 def test_reference_is_uniform_on_w_d():
     """The near-x0 share of the all-region sample equals the ratio of the two rejection rates."""
     s = SYSTEMS[8]
