@@ -130,18 +130,57 @@ def certificate(system: System, A: np.ndarray, b: np.ndarray,
     return float(best_val.max()), best_slope
 
 
-def band_rows(system: System, bounds: LinearTorqueBounds,
-              margin: float | np.ndarray = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+def band_rows(system: System, bounds: LinearTorqueBounds, margin: float | np.ndarray = 1e-7,
+              pieces: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Rows (A, b) of {q_k in [q_lo, q_hi]} n {|linear bound_k| <= u_max - margin_k}.
 
     Any polytope inside these rows is certified at the bounds' times: the band holds on the q
     intervals, and the linear bounds keep the torque within u_max - margin.
+
+    With `pieces` > 1, at a time whose interval has sin of one curvature, the side that curvature
+    allows gets the chords of `pieces` equal sub-intervals instead of one band row (`_with_chords`).
     """
     h = bounds.q_rows
-    u = system.u_max - np.asarray(margin, dtype=float)
-    A = np.vstack([h, -h, bounds.coef, -bounds.coef])
-    b = np.concatenate([bounds.q_hi, -bounds.q_lo, u - bounds.upper, u + bounds.lower])
+    u = system.u_max - np.broadcast_to(np.asarray(margin, dtype=float), bounds.q_lo.shape)
+    upper_A, upper_b = bounds.coef, u - bounds.upper
+    lower_A, lower_b = -bounds.coef, u + bounds.lower
+    if pieces > 1:
+        return _with_chords(system, bounds, u, pieces)
+    A = np.vstack([h, -h, upper_A, lower_A])
+    b = np.concatenate([bounds.q_hi, -bounds.q_lo, upper_b, lower_b])
     return A, b
+
+
+def _with_chords(system: System, bounds: LinearTorqueBounds, u: np.ndarray, pieces: int):
+    """`band_rows` with chord rows: where sin is convex on [lo_k, hi_k] (sin <= 0 there), sin lies below the
+    piecewise-linear interpolant g of its values at `pieces` + 1 equal nodes, and g is the max of its chord
+    lines (each chord lies below a convex function outside its own sub-interval), so the rows
+    m l^2 qdd + m g l chord_i(q) <= u_max - margin for every i imply u <= u_max - margin on the interval;
+    they replace the upper band row. Where sin is concave (sin >= 0) the same holds for the lower side
+    with g the min of its chords. Elsewhere the band rows stay."""
+    p = system.pendulum
+    h, lo, hi = bounds.q_rows, bounds.q_lo, bounds.q_hi
+    qdd = (bounds.coef - p.gravity_torque * bounds.slopes[:, None] * h) / p.inertia
+    rows, rhs = [h, -h], [hi, -lo]
+    for k in range(len(lo)):
+        turns = np.floor(lo[k] / np.pi)  # sin keeps one sign on [j pi, (j + 1) pi]
+        one_sign = hi[k] <= (turns + 1) * np.pi
+        convex = one_sign and int(turns) % 2 == 1  # sin <= 0 on [j pi, (j + 1) pi] for odd j
+        nodes = np.linspace(lo[k], hi[k], pieces + 1)
+        alpha = chord_slope(nodes[:-1], nodes[1:])
+        beta = np.sin(nodes[:-1]) - alpha * nodes[:-1]
+        line = p.inertia * qdd[k] + p.gravity_torque * alpha[:, None] * h[k]  # m l^2 qdd + m g l alpha q
+        pad = 1e-12 * p.gravity_torque
+        if one_sign and convex:
+            rows += [line, [-bounds.coef[k]]]
+            rhs += [u[k] - p.gravity_torque * beta - pad, [u[k] + bounds.lower[k]]]
+        elif one_sign:
+            rows += [[bounds.coef[k]], -line]
+            rhs += [[u[k] - bounds.upper[k]], u[k] + p.gravity_torque * beta - pad]
+        else:
+            rows += [[bounds.coef[k]], [-bounds.coef[k]]]
+            rhs += [[u[k] - bounds.upper[k]], [u[k] + bounds.lower[k]]]
+    return np.vstack(rows), np.concatenate([np.atleast_1d(np.asarray(r, dtype=float)) for r in rhs])
 
 
 
@@ -474,23 +513,27 @@ def own_lines(A: np.ndarray, S: np.ndarray, tol: float = 1e-10) -> list[tuple[np
     return out
 
 
-def band_lines(system: System, lp: PolytopeLP, S: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Four certificate lines of P at one time, by four LPs with their multipliers: P's exact q range
-    [lo, hi] (supports of +-h) and the supports of +-(m l^2 qdd + m g l alpha q), alpha the sine's chord
-    slope on [lo, hi]. Their parallelogram holds P's shadow, and the torque on it is within the band
-    bound m g l (max - min of sin q - alpha q on [lo, hi]) of its two supports: what a band polytope's
-    rows prove at that time when `remove_redundant` dropped some of them as implied by other times."""
+def band_lines(system: System, lp: PolytopeLP, S: np.ndarray, pieces: int = 1) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Certificate lines of P at one time, by LPs with their multipliers: P's exact q range [lo, hi]
+    (supports of +-h) and the supports of +-(m l^2 qdd + m g l alpha q) for alpha the sine's chord slope
+    on [lo, hi] and, with `pieces` > 1, on each of that many equal sub-intervals (2 + 2 (1 + pieces) LPs).
+    Their polygon holds P's shadow; with the chord slope alone the torque on it is within the band
+    bound m g l (max - min of sin q - alpha q on [lo, hi]) of its two supports, and the sub-intervals'
+    slopes follow a polytope built with chords (`band_rows`). What a band polytope's rows prove at that
+    time when `remove_redundant` dropped some of them as implied by other times."""
     p = system.pendulum
     lines = []
     hi, y_hi, _ = _support_with_duals(lp, S[0])
     lo_neg, y_lo, _ = _support_with_duals(lp, -S[0])
     lines += [(np.array([1.0, 0.0]), y_hi), (np.array([-1.0, 0.0]), y_lo)]
-    alpha = float(chord_slope(-lo_neg, hi))
-    d = np.array([p.gravity_torque * alpha, p.inertia])
-    scale = np.linalg.norm(d)
-    for sign in (1.0, -1.0):
-        _, y, _ = _support_with_duals(lp, sign * (S.T @ d))
-        lines.append((sign * d / scale, y / scale))
+    nodes = np.linspace(-lo_neg, hi, pieces + 1)
+    slopes = np.concatenate([[float(chord_slope(-lo_neg, hi))], chord_slope(nodes[:-1], nodes[1:]) if pieces > 1 else []])
+    for alpha in slopes:
+        d = np.array([p.gravity_torque * alpha, p.inertia])
+        scale = np.linalg.norm(d)
+        for sign in (1.0, -1.0):
+            _, y, _ = _support_with_duals(lp, sign * (S.T @ d))
+            lines.append((sign * d / scale, y / scale))
     return lines
 
 
@@ -521,12 +564,13 @@ def _lines_worst(system: System, lines, subset) -> float:
 
 
 def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray | None = None,
-                       prune: bool = True, own_rows: bool = False) -> list[tuple[float, np.ndarray, float, np.ndarray]]:
+                       prune: bool = True, own_rows: bool = False,
+                       pieces: int = 1) -> list[tuple[float, np.ndarray, float, np.ndarray]]:
     """Certificate lines of one polytope, per time: if `own_rows`, the polytope's own rows in that time's
-    plane (`own_lines`) when they alone prove |u| <= u_max there (a band polytope's construction bound,
-    no LP), else those rows with `band_lines` (four LPs) when together they prove the bound
-    `needed_bounds` asks at that time (so the continuous-time bound still holds); else the edges of its
-    exact shadow (their
+    plane (`own_lines`) when they alone prove the bound `needed_bounds` asks at that time (a band
+    polytope's construction bound, no LP; the needed bound keeps the continuous-time bound within u_max),
+    else those rows with `band_lines` (4, or 2 + 2 (1 + pieces), LPs) when together they prove it; else
+    the edges of its exact shadow (their
     outward normals, offsets and LP multipliers), then, if `prune`, fewer lines while the polygon stays
     bounded and keeps three quarters of its torque slack (every second line at once while that works,
     then one by one). Returns (t, normal, offset, y) per line."""
@@ -543,14 +587,14 @@ def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.n
             offset = float(b @ y + np.abs(A.T @ y - S.T @ nu) @ box)
             return nu, offset + 1e-12 * (1.0 + abs(offset)), y
 
+        if own_rows and needed is None:
+            needed = needed_bounds(system, A, b, times)
         own = [as_line(nu, y) for nu, y in own_lines(A, S)] if own_rows else []
-        if own and _lines_worst(system, own, range(len(own))) <= system.u_max:
+        if own and _lines_worst(system, own, range(len(own))) <= needed[j]:
             out += [(float(t), nu, c, y) for nu, c, y in own]  # the polytope's own rows prove it: no LP
             continue
-        if own_rows:  # four LPs before the whole shadow (40-100): P's band at this time
-            band = own + [as_line(nu, y) for nu, y in band_lines(system, lp, S)]
-            if needed is None:
-                needed = needed_bounds(system, A, b, times)
+        if own_rows:  # a few LPs before the whole shadow (40-100): P's band at this time
+            band = own + [as_line(nu, y) for nu, y in band_lines(system, lp, S, pieces)]
             if _lines_worst(system, band, range(len(band))) <= needed[j]:
                 out += [(float(t), nu, c, y) for nu, c, y in band]
                 continue
@@ -576,10 +620,10 @@ def derive_certificate(system: System, A: np.ndarray, b: np.ndarray, times: np.n
 
 
 def _derive_job(args):
-    system_id, A, b, times, own_rows = args
+    system_id, A, b, times, own_rows, pieces = args
     from .systems import get_system
 
-    return derive_certificate(get_system(system_id), A, b, times, own_rows=own_rows)
+    return derive_certificate(get_system(system_id), A, b, times, own_rows=own_rows, pieces=pieces)
 
 
 def library_certificate(library, times: np.ndarray | None = None, workers: int | None = None,
@@ -592,7 +636,9 @@ def library_certificate(library, times: np.ndarray | None = None, workers: int |
     from .certificate import Certificate
     from .progress import progress_bar
 
-    jobs = [(library.system.id, A, b, times, own_rows) for A, b in library.polytopes()]
+    # a library built with chords (`band_rows`) is proved by lines of the same slopes where a row is gone
+    pieces = int((library.meta.get("settings") or {}).get("pieces", 1)) if own_rows else 1
+    jobs = [(library.system.id, A, b, times, own_rows, pieces) for A, b in library.polytopes()]
     workers = workers or min(len(jobs), os.cpu_count() or 1)
     desc = f"certificate system {library.system.id}"
     if workers > 1:

@@ -455,6 +455,9 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
 ELLIPSOID_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "certified-band"}
 CONTINUOUS_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "grow"}
 CONTINUOUS_BAND_TIMES = 41
+# chords per band side where sin keeps one curvature (`certify.band_rows`): measured on 10 committed seeds of
+# system 7, a region holds 1.15 % of W_d with the single band row, 2.19 % with 2 chords, 2.40 % with 3
+CONTINUOUS_BAND_PIECES = 3
 MVIE_SOLVER_NAMES = {"clarabel": "Clarabel (through cvxpy): log-det cone program",
                      "barrier": "iris.mvie_barrier: log-det and second-order-cone barrier, damped Newton (numpy)"}
 
@@ -481,7 +484,8 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
     elif method == "ellipsoid-band":
         settings, seeding = BandSettings(), SeedingSettings(**ELLIPSOID_BAND_SEEDING)
     else:
-        settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier", contain_seed=True)
+        settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier", contain_seed=True,
+                                pieces=CONTINUOUS_BAND_PIECES)
         seeding = SeedingSettings(**CONTINUOUS_BAND_SEEDING)
     if max_polytopes is not None:  # a larger (or smaller) budget of the same method: the library-size family
         seeding = replace(seeding, max_polytopes=int(max_polytopes))

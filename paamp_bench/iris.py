@@ -405,6 +405,8 @@ class BandSettings:
     # so a region cannot drift onto one already grown (IRIS's own rule; without it 27-57 % of the committed
     # continuous regions left their seeds and piled onto the same few large regions)
     contain_seed: bool = False
+    # chords per band side where sin keeps one curvature on a time's interval (`certify.band_rows`); 1: the band
+    pieces: int = 1
 
 
 def band_times(system: System, settings: BandSettings) -> np.ndarray:
@@ -415,20 +417,21 @@ def band_times(system: System, settings: BandSettings) -> np.ndarray:
 
 
 def band_polytope(system: System, q_lo: np.ndarray, q_hi: np.ndarray, times: np.ndarray | None = None,
-                  margin: float | np.ndarray = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+                  margin: float | np.ndarray = 1e-7, pieces: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """box n {q_k in [q_lo_k, q_hi_k]} n {the chord-slope band of those intervals, |u| <= u_max - margin_k}:
     four rows per time, inside W_d at every one of `times` (default: the samples) by construction
     (`certify.band_rows`)."""
     from .certify import band_rows, linear_torque_bounds
 
     base_A, base_b = box_rows(system)
-    A, b = band_rows(system, linear_torque_bounds(system, q_lo, q_hi, times=times), margin)
+    A, b = band_rows(system, linear_torque_bounds(system, q_lo, q_hi, times=times), margin, pieces)
     return np.vstack([base_A, A]), np.concatenate([base_b, b])
 
 
-def _grown(system: System, q_lo: np.ndarray, q_hi: np.ndarray, times, margin, solver: str = "clarabel"):
+def _grown(system: System, q_lo: np.ndarray, q_hi: np.ndarray, times, margin, solver: str = "clarabel",
+           pieces: int = 1):
     """(log det B, A, b, centre, B) of the band polytope of the intervals and its MVIE, or None."""
-    A, b = band_polytope(system, q_lo, q_hi, times, margin)
+    A, b = band_polytope(system, q_lo, q_hi, times, margin, pieces)
     e = MVIE_SOLVERS[solver](A, b)
     if e is None:
         return None
@@ -463,7 +466,7 @@ def _grow_band(system: System, seed: np.ndarray, settings: BandSettings, times: 
     def grown(lo, hi):
         if settings.contain_seed:
             lo, hi = np.minimum(lo, q_seed), np.maximum(hi, q_seed)
-        cand = _grown(system, lo, hi, times, margin, settings.mvie)
+        cand = _grown(system, lo, hi, times, margin, settings.mvie, settings.pieces)
         if cand is None or (settings.contain_seed and np.any(cand[1] @ seed > cand[2] + 1e-9)):
             return None
         return cand

@@ -221,17 +221,20 @@ def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel():
             assert np.all(np.linalg.norm(A @ B2, axis=1) + A @ d2 <= b + 1e-12)
 
 
-def test_continuous_region_is_proved_for_all_t_by_its_own_margins():
-    """One `continuous-band` region (barrier MVIE): the bound the growth loop proves from its margins is
-    `certify.continuous_bound` of the band's own bounds u_max - mu_j at the 41 times, below u_max; the
-    exact oracle at those times stays within u_max - mu_j; the MVIE lies inside, and so does the seed."""
+@pytest.mark.parametrize("pieces", [1, 3])
+def test_continuous_region_is_proved_for_all_t_by_its_own_margins(pieces):
+    """One `continuous-band` region (barrier MVIE; the single band row per side, and 3 chords where sin
+    keeps one curvature): the bound the growth loop proves from its margins is `certify.continuous_bound`
+    of the band's own bounds u_max - mu_j at the 41 times, below u_max; the exact oracle at those times
+    stays within u_max - mu_j; the MVIE lies inside, and so does the seed."""
     from paamp_bench.certify import continuous_bound, exact_torque_range
     from paamp_bench.decompose import CONTINUOUS_BAND_TIMES, DecomposeSettings, seed_omegas
     from paamp_bench.iris import BandSettings, band_region, band_times
 
     s = get_system(7)
     seeds, _ = seed_omegas(s, DecomposeSettings())
-    settings = BandSettings(iterations=3, times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier", contain_seed=True)
+    settings = BandSettings(iterations=3, times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier", contain_seed=True,
+                            pieces=pieces)
     seed = seeds[len(seeds) // 2]
     r = band_region(s, seed, settings)
     assert np.all(r["A"] @ seed <= r["b"] + 1e-9)
@@ -408,15 +411,18 @@ def test_own_lines_are_exact_certificate_lines():
     assert proved >= 1  # the band's own rows prove some samples without any LP
 
 
-def test_band_lines_prove_the_times_own_rows_leave_open_and_bound_the_exact_range():
-    """On a committed continuous-time polytope at a time where its own rows do not prove |u| <= u_max
-    (`remove_redundant` dropped band rows that other times imply), `band_lines` gives four exact
-    certificate lines (A^T y = S^T nu, y >= 0, b^T y the support) whose polygon contains the exact
-    shadow: its torque range holds the exact oracle's, and, with the own rows, it proves the time."""
+@pytest.mark.parametrize("sid", [4, 7])
+def test_band_lines_prove_the_times_own_rows_leave_open_and_bound_the_exact_range(sid):
+    """On a committed continuous-time polytope (system 4: single band rows; system 7: built with chords)
+    at a time where its own rows do not prove |u| <= u_max (`remove_redundant` dropped band rows that
+    other times imply), `band_lines` (with the library's chords) gives exact certificate lines
+    (A^T y = S^T nu, y >= 0, b^T y the support) whose polygon contains the exact shadow: its torque
+    range holds the exact oracle's, and, with the own rows, it proves the time."""
     from paamp_bench.certify import _lines_worst, band_lines, exact_torque_range, own_lines
     from paamp_bench.lp import PolytopeLP
 
-    lib = load_library(library_path(4, "continuous"), 4)
+    lib = load_library(library_path(sid, "continuous"), sid)
+    pieces = int(lib.meta["settings"].get("pieces", 1))
     times = np.asarray(lib.meta["certified_times"], dtype=float)
     seg, u_max = lib.system.segment, lib.system.u_max
     opened = 0
@@ -429,11 +435,12 @@ def test_band_lines_prove_the_times_own_rows_leave_open_and_bound_the_exact_rang
             if own and _lines_worst(lib.system, own, range(len(own))) <= u_max:
                 continue
             opened += 1
-            band = band_lines(lib.system, lp, S)
+            band = band_lines(lib.system, lp, S, pieces)
+            assert len(band) == 2 + 2 * (1 + (pieces if pieces > 1 else 0))
             for nu, y in band:
                 assert np.all(y >= 0) and np.linalg.norm(A.T @ y - S.T @ nu) <= 1e-8 * np.linalg.norm(y)
             lines = [(nu, float(b @ y)) for nu, y in band]
-            alone = _lines_worst(lib.system, lines, range(4))
+            alone = _lines_worst(lib.system, lines, range(len(lines)))
             exact = exact_torque_range(lib.system, A, b, np.array([t]), lp=lp)
             assert alone >= exact.worst - 1e-7  # an outer polygon: never below the truth
             both = own + lines

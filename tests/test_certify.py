@@ -111,3 +111,47 @@ def test_chord_slope_is_the_chord_and_the_tangent_when_narrow():
     np.testing.assert_allclose(alpha[narrow], np.cos(0.5 * (lo[narrow] + hi[narrow])), atol=1e-9)
     # the chord of sin over one full period is flat
     assert chord_slope(np.array([-np.pi]), np.array([np.pi]))[0] == pytest.approx(0.0, abs=1e-15)
+
+
+@pytest.mark.parametrize("pieces", [2, 3])
+def test_chord_rows_are_sound_on_dense_samples_and_tighter_than_the_band(pieces):
+    """`band_rows` with chords, in each time's (q, qdd) plane on a dense q grid: the rows' qdd bound
+    (the min over its rows of the line's bound, on the side the chords replace) never exceeds the exact
+    bound (u_max - margin - m g l sin q) / m l^2 (sound), is at least the single band row's (it only
+    grows the polytope), and its worst gap to the exact bound is at most half the band's where the chords
+    are used. Intervals of both curvatures, and ones that cross a zero of sin, where the band rows stay."""
+    from paamp_bench.certify import band_rows, linear_torque_bounds
+    from paamp_bench.systems import get_system
+
+    s = get_system(7)
+    p, seg = s.pendulum, s.segment
+    lo = np.array([-2.9, 0.3, 3.5, -0.4, 1.0, -2.0, 0.05, 4.0, -1.2, 2.0, -3.0])
+    hi = lo + np.array([1.8, 1.2, 2.5, 0.9, 2.0, 1.5, 3.0, 1.0, 1.1, 1.1, 2.5])
+    bounds = linear_torque_bounds(s, lo, hi)
+    margin = 1e-3
+    A1, b1 = band_rows(s, bounds, margin)
+    Ak, bk = band_rows(s, bounds, margin, pieces)
+    H, G = seg.sample_q_rows, seg.sample_qdd_rows
+    u = s.u_max - margin
+    chords = 0
+    for k in range(len(lo)):
+        q = np.linspace(lo[k], hi[k], 20_001)
+        for side in (1.0, -1.0):  # the upper bound on qdd, then the lower one (as a bound on -qdd)
+
+            def qdd_bound(A, b):
+                # rows a = c_h h_k + c_g g_k in time k's plane with c_g of this side's sign: c_h q + c_g qdd <= b
+                coef, *_ = np.linalg.lstsq(np.vstack([H[k], G[k]]).T, A.T, rcond=None)
+                exact_row = np.linalg.norm(np.vstack([H[k], G[k]]).T @ coef - A.T, axis=0) < 1e-9
+                mine = exact_row & (side * coef[1] > 1e-12)
+                return np.min((b[mine][:, None] - coef[0, mine][:, None] * q) / (side * coef[1, mine][:, None]),
+                              axis=0), int(mine.sum())
+            exact = (u - side * p.gravity_torque * np.sin(q)) / p.inertia  # side * qdd <= exact
+            band, _ = qdd_bound(A1, b1)
+            mine, rows = qdd_bound(Ak, bk)
+            assert np.all(mine <= exact + 1e-9)  # sound
+            assert np.all(mine >= band - 1e-9)  # never tighter than the band
+            if rows > 1:
+                chords += 1
+                assert rows == pieces
+                assert (exact - mine).max() <= 0.5 * (exact - band).max() + 1e-9
+    assert chords >= 8  # most intervals have one curvature: the chords are in use
