@@ -411,9 +411,9 @@ def test_own_lines_are_exact_certificate_lines():
     assert proved >= 1  # the band's own rows prove some samples without any LP
 
 
-@pytest.mark.parametrize("sid", [4, 7])
+@pytest.mark.parametrize("sid", [5, 7])
 def test_band_lines_prove_the_times_own_rows_leave_open_and_bound_the_exact_range(sid):
-    """On a committed continuous-time polytope (system 4: single band rows; system 7: built with chords)
+    """On a committed continuous-time polytope (system 5: single band rows; system 7: built with chords)
     at a time where its own rows do not prove |u| <= u_max (`remove_redundant` dropped band rows that
     other times imply), `band_lines` (with the library's chords) gives exact certificate lines
     (A^T y = S^T nu, y >= 0, b^T y the support) whose polygon contains the exact shadow: its torque
