@@ -142,12 +142,10 @@ def band_rows(system: System, bounds: LinearTorqueBounds, margin: float | np.nda
     """
     h = bounds.q_rows
     u = system.u_max - np.broadcast_to(np.asarray(margin, dtype=float), bounds.q_lo.shape)
-    upper_A, upper_b = bounds.coef, u - bounds.upper
-    lower_A, lower_b = -bounds.coef, u + bounds.lower
     if pieces > 1:
         return _with_chords(system, bounds, u, pieces)
-    A = np.vstack([h, -h, upper_A, lower_A])
-    b = np.concatenate([bounds.q_hi, -bounds.q_lo, upper_b, lower_b])
+    A = np.vstack([h, -h, bounds.coef, -bounds.coef])
+    b = np.concatenate([bounds.q_hi, -bounds.q_lo, u - bounds.upper, u + bounds.lower])
     return A, b
 
 
