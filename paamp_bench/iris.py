@@ -419,8 +419,8 @@ def band_times(system: System, settings: BandSettings) -> np.ndarray:
 def band_polytope(system: System, q_lo: np.ndarray, q_hi: np.ndarray, times: np.ndarray | None = None,
                   margin: float | np.ndarray = 1e-7, pieces: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """box n {q_k in [q_lo_k, q_hi_k]} n {the chord-slope band of those intervals, |u| <= u_max - margin_k}:
-    four rows per time, inside W_d at every one of `times` (default: the samples) by construction
-    (`certify.band_rows`)."""
+    four rows per time (3 + `pieces` where a side follows sin by chords), inside W_d at every one of
+    `times` (default: the samples) by construction (`certify.band_rows`)."""
     from .certify import band_rows, linear_torque_bounds
 
     base_A, base_b = box_rows(system)
