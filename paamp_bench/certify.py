@@ -149,6 +149,19 @@ def band_rows(system: System, bounds: LinearTorqueBounds, margin: float | np.nda
     return A, b
 
 
+def chords(lo: float, hi: float, pieces: int) -> tuple[np.ndarray, np.ndarray]:
+    """(slopes, intercepts) of sin's chords on `pieces` equal sub-intervals of [lo, hi]."""
+    nodes = np.linspace(lo, hi, pieces + 1)
+    alpha = chord_slope(nodes[:-1], nodes[1:])
+    return alpha, np.sin(nodes[:-1]) - alpha * nodes[:-1]
+
+
+def adjacent_max(per_interval: np.ndarray) -> np.ndarray:
+    """Per time t_j of J + 1 times, the larger of the values of its (one or two) intervals."""
+    return np.maximum(np.concatenate([per_interval[:1], per_interval]),
+                      np.concatenate([per_interval, per_interval[-1:]]))
+
+
 def _with_chords(system: System, bounds: LinearTorqueBounds, u: np.ndarray, pieces: int):
     """`band_rows` with chord rows: where sin is convex on [lo_k, hi_k] (sin <= 0 there), sin lies below the
     piecewise-linear interpolant g of its values at `pieces` + 1 equal nodes, and g is the max of its chord
@@ -164,9 +177,7 @@ def _with_chords(system: System, bounds: LinearTorqueBounds, u: np.ndarray, piec
         turns = np.floor(lo[k] / np.pi)  # sin keeps one sign on [j pi, (j + 1) pi]
         one_sign = hi[k] <= (turns + 1) * np.pi
         convex = one_sign and int(turns) % 2 == 1  # sin <= 0 on [j pi, (j + 1) pi] for odd j
-        nodes = np.linspace(lo[k], hi[k], pieces + 1)
-        alpha = chord_slope(nodes[:-1], nodes[1:])
-        beta = np.sin(nodes[:-1]) - alpha * nodes[:-1]
+        alpha, beta = chords(lo[k], hi[k], pieces)
         line = p.inertia * qdd[k] + p.gravity_torque * alpha[:, None] * h[k]  # m l^2 qdd + m g l alpha q
         pad = 1e-12 * p.gravity_torque
         if one_sign and convex:
@@ -524,8 +535,7 @@ def band_lines(system: System, lp: PolytopeLP, S: np.ndarray, pieces: int = 1) -
     hi, y_hi, _ = _support_with_duals(lp, S[0])
     lo_neg, y_lo, _ = _support_with_duals(lp, -S[0])
     lines += [(np.array([1.0, 0.0]), y_hi), (np.array([-1.0, 0.0]), y_lo)]
-    nodes = np.linspace(-lo_neg, hi, pieces + 1)
-    slopes = np.concatenate([[float(chord_slope(-lo_neg, hi))], chord_slope(nodes[:-1], nodes[1:]) if pieces > 1 else []])
+    slopes = np.concatenate([[float(chord_slope(-lo_neg, hi))], chords(-lo_neg, hi, pieces)[0] if pieces > 1 else []])
     for alpha in slopes:
         d = np.array([p.gravity_torque * alpha, p.inertia])
         scale = np.linalg.norm(d)
@@ -543,9 +553,7 @@ def needed_bounds(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarra
     times = np.asarray(times, dtype=float)
     if times[0] > 1e-12 or abs(times[-1] - system.T) > 1e-12:
         return np.full(len(times), system.u_max)
-    terms = continuous_bound(system, A, b, times, np.zeros(len(times)))[1]
-    adjacent = np.maximum(np.concatenate([terms[:1], terms]), np.concatenate([terms, terms[-1:]]))
-    return system.u_max - adjacent
+    return system.u_max - adjacent_max(continuous_bound(system, A, b, times, np.zeros(len(times)))[1])
 
 
 def _lines_worst(system: System, lines, subset) -> float:

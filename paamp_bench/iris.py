@@ -513,7 +513,9 @@ def _interpolation_terms(system: System, A: np.ndarray, b: np.ndarray, times: np
 def _margins_for(terms: np.ndarray) -> np.ndarray:
     """Per time, the larger interpolation term of its two intervals: the margin below u_max at the times
     that makes the torque proved within u_max between them."""
-    return np.maximum(np.concatenate([terms[:1], terms]), np.concatenate([terms, terms[-1:]]))
+    from .certify import adjacent_max
+
+    return adjacent_max(terms)
 
 
 def _interval_rows(system: System, A: np.ndarray) -> np.ndarray:
