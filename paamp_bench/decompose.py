@@ -453,7 +453,10 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
 # the region budgets of the band methods (`iris.SeedingSettings`), and the continuous method's times:
 # 41 uniform times need margins of about 2 % of u_max for the interpolation bound (docs/formats.md)
 ELLIPSOID_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "certified-band"}
-CONTINUOUS_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "grow"}
+# target_all 1: grow until the budget. The seed pool holds only points with a 5 % torque margin, and the
+# held-out coverage missing at its 0.95 target lies mostly outside it: on system 4 (chords), 10.5 of the
+# 15.1 points not covered have |u| > 0.95 u_max at a sample; growing on to 200 regions gave 0.849 -> 0.875
+CONTINUOUS_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "grow", "target_all": 1.0}
 CONTINUOUS_BAND_TIMES = 41
 # chords per band side where sin keeps one curvature (`certify.band_rows`): measured on 10 committed seeds of
 # system 7, a region holds 1.15 % of W_d with the single band row, 2.19 % with 2 chords, 2.40 % with 3

@@ -247,7 +247,7 @@ def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float 
     path does not change under that affine map, and the Newton systems stay well scaled however
     thin the polytope. The result is the cone program's optimum to `gap`, without cvxpy's
     canonicalisation. Same normalisation and return as `mvie`, which also answers when the last
-    centring does not converge (a stalled line search or the Newton budget spent)."""
+    centring ends with a Newton decrement above 1e-6 (stalled, or the Newton budget spent)."""
     from .lp import chebyshev_ball
 
     n = A.shape[1]
@@ -313,7 +313,6 @@ def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float 
             newton += 1
             # only the last centring must be exact; before it a rough centre is a good start
             if decrement < (1e-10 if last else 1e-2) or newton > max_newton:
-                centred = decrement < 1e-10
                 break
             f0, alpha = value(beta, d), 1.0
             while value(beta + alpha * step[:p], d + alpha * step[p:]) > f0 - 0.01 * alpha * decrement:
@@ -323,6 +322,11 @@ def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float 
             if alpha < 1e-10:
                 break
             beta, d = beta + alpha * step[:p], d + alpha * step[p:]
+        # centred: the decrement bounds how far t f0 + phi is above its minimum, so 1e-6 is far inside the
+        # gap. 1e-10 is aimed at, but t log det B is ~1e9 on the last centring and the line search cannot
+        # resolve a decrease below ~1e-7: 14-18 % of a continuous build's MVIEs stalled (or spent the 50
+        # steps) at 1e-10-4e-8 and went to Clarabel before this rule
+        centred = last and decrement < 1e-6
         d_k, B_k = d_k + B_k @ d, B_k @ beta[index]
         if last:
             break

@@ -198,12 +198,19 @@ def test_mvie_of_a_box_is_its_inscribed_axis_ellipsoid():
 
 
 
-def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel():
+def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel(monkeypatch):
     """The dedicated barrier MVIE: a box's inscribed axis ellipsoid (known answer), and on committed
     polytopes of three libraries (30-170 rows, thin band polytopes among them) the cone program's
     optimum as Clarabel finds it (log det B within 1e-5, centre within 1e-3 of the polytope's scale),
-    strictly inside (|B a_i| + a_i . d <= b_i)."""
+    strictly inside (|B a_i| + a_i . d <= b_i), by the barrier itself: its Clarabel fallback is
+    disabled (before the stall rule, 2 of these 12 polytopes went to it)."""
+    import paamp_bench.iris as iris
     from paamp_bench.iris import mvie, mvie_barrier
+
+    def no_fallback(A, b):
+        raise AssertionError("mvie_barrier fell back to Clarabel")
+
+    monkeypatch.setattr(iris, "mvie", no_fallback)
 
     half = np.array([1.0, 2.0, 0.5, 0.1])
     A = np.vstack([np.eye(4), -np.eye(4)])
