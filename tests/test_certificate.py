@@ -420,11 +420,12 @@ def test_own_lines_are_exact_certificate_lines():
 
 @pytest.mark.parametrize("sid", [5, 7])
 def test_band_lines_prove_the_times_own_rows_leave_open_and_bound_the_exact_range(sid):
-    """On a committed continuous-time polytope (system 5: single band rows; system 7: built with chords)
-    at a time where its own rows do not prove |u| <= u_max (`remove_redundant` dropped band rows that
-    other times imply), `band_lines` (with the library's chords) gives exact certificate lines
-    (A^T y = S^T nu, y >= 0, b^T y the support) whose polygon contains the exact shadow: its torque
-    range holds the exact oracle's, and, with the own rows, it proves the time."""
+    """On a committed continuous-time polytope (systems 5 and 7, built with chords) at a time where its
+    own rows do not prove |u| <= u_max (`remove_redundant` dropped band rows that other times imply),
+    `band_lines` (with the library's chords) gives exact certificate lines (A^T y = S^T nu, y >= 0,
+    b^T y the support) whose polygon contains the exact shadow: its torque range holds the exact
+    oracle's, and, with the own rows, it proves the time. Without the chords (pieces 1: the four lines
+    of a single-band-row library) the polygon still contains the shadow."""
     from paamp_bench.certify import _lines_worst, band_lines, exact_torque_range, own_lines
     from paamp_bench.lp import PolytopeLP
 
@@ -445,13 +446,17 @@ def test_band_lines_prove_the_times_own_rows_leave_open_and_bound_the_exact_rang
             band = band_lines(lib.system, lp, S, pieces)
             assert len(band) == 2 + 2 * (1 + (pieces if pieces > 1 else 0))
             for nu, y in band:
-                assert np.all(y >= 0) and np.linalg.norm(A.T @ y - S.T @ nu) <= 1e-8 * np.linalg.norm(y)
+                # to HiGHS's dual feasibility tolerance (1e-7; up to 1.6e-8 seen on system 5); the loader's
+                # check loosens each offset by |A^T y - S^T nu| over the box, so the residual stays sound
+                assert np.all(y >= 0) and np.linalg.norm(A.T @ y - S.T @ nu) <= 1e-7 * np.linalg.norm(y)
             lines = [(nu, float(b @ y)) for nu, y in band]
             alone = _lines_worst(lib.system, lines, range(len(lines)))
             exact = exact_torque_range(lib.system, A, b, np.array([t]), lp=lp)
             assert alone >= exact.worst - 1e-7  # an outer polygon: never below the truth
             both = own + lines
             assert _lines_worst(lib.system, both, range(len(both))) <= u_max
+            single = [(nu, float(b @ y)) for nu, y in band_lines(lib.system, lp, S, 1)]
+            assert len(single) == 4 and _lines_worst(lib.system, single, range(4)) >= exact.worst - 1e-7
     assert opened >= 5  # the case exists in the committed library (not a test that cannot fail)
 
 
