@@ -603,6 +603,9 @@ class SeedingSettings:
     # regions from the free-fall seeds (`decompose.seed_omegas`, random order) first: "" none, "grow" grown
     # from them, "certified-band" their certified-band polytopes (pruned, when the regions are band regions)
     free_fall_first: str = ""
+    # once every pool meets its target, grow on to the budget (the pool furthest below full coverage
+    # first) instead of stopping: the targets order the seeds, the budget ends the growth
+    grow_on: bool = False
 
 
 def _region_job(args):
@@ -634,8 +637,8 @@ def iris_library(system: System, seed: int = 0, settings: IrisSettings | BandSet
                  progress: bool | None = None) -> tuple[list[dict], dict]:
     """Coverage-driven IRIS: if `free_fall_first`, grow regions from the free-fall seeds first; then from
     seed points no region covers yet, near x0 and xf first (the pool furthest below its target, near
-    pools weighted), until every pool meets its target or the polytope budget is spent; then drop
-    regions that cover no seed point alone.
+    pools weighted), until every pool meets its target (with `grow_on`, on from the pool furthest below
+    full coverage) or the polytope budget is spent; then drop regions that cover no seed point alone.
 
     Returns the regions (dicts of `iris_region`, with the seed) and build facts."""
     from concurrent.futures import ProcessPoolExecutor
@@ -689,6 +692,8 @@ def iris_library(system: System, seed: int = 0, settings: IrisSettings | BandSet
                 grow(first[start:start + step], first_settings)
         while len(regions) < seeding.max_polytopes:
             short = {k: targets[k] - covered[k].mean() for k in pools}
+            if seeding.grow_on and max(short.values()) <= 0:
+                short = {k: 1.0 - covered[k].mean() for k in pools}
             region = max(short, key=lambda k: short[k] * (1.0 if k == "all" else seeding.near_weight))
             if short[region] <= 0:
                 break

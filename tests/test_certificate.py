@@ -291,6 +291,26 @@ def test_iris_build_is_deterministic():
         assert np.array_equal(a["A"], b["A"]) and np.array_equal(a["b"], b["b"])
 
 
+def test_grow_on_keeps_seeding_past_the_targets_to_the_budget():
+    """`SeedingSettings.grow_on`: with targets met before the budget, the build stops there without it
+    and grows on to the budget with it; the regions before the stop are the same."""
+    from dataclasses import replace
+
+    from paamp_bench.iris import IrisSettings, SeedingSettings, iris_library
+
+    s = get_system(7)
+    seeding = SeedingSettings(pool_all=2000, pool_near=500, max_polytopes=7, target_all=0.01, target_near=0.01)
+    runs = [iris_library(s, 3, IrisSettings(iterations=3), replace(seeding, grow_on=on), workers=1, progress=False)
+            for on in (False, True)]
+    (stopped, f_stop), (grown, f_grown) = runs
+    assert min(f_stop["seed_pool_coverage"].values()) >= 0.01 and f_stop["regions_grown"] < 7
+    assert f_grown["regions_grown"] == 7
+    by_seed = {r["seed"].tobytes(): r for r in grown}
+    for r in stopped:
+        twin = by_seed[r["seed"].tobytes()]
+        assert np.array_equal(r["A"], twin["A"]) and np.array_equal(r["b"], twin["b"])
+
+
 # ---- continuous time --------------------------------------------------------------------------------
 def test_derivative_coefficients_against_finite_differences(rng):
     """The Bernstein coefficients of q', q'', q'''' (convex-hull bounds) evaluate to the derivatives of
