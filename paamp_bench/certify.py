@@ -417,6 +417,10 @@ def _extremes_by_time(system: System, A: np.ndarray, b: np.ndarray, times: np.nd
     H, G = seg.q_rows(times), seg.qdd_rows(times)
     box = PolytopeLP(A, b)
     qlo, qhi = box.ranges(H)
+    for k in np.flatnonzero(~(np.isfinite(qlo) & np.isfinite(qhi))):
+        # on a few thin polytopes of about 200 rows a warm-started range LP ends in a solver error where a
+        # cold one is optimal (system 7's continuous build: 1 of 191 polytopes, 2 of its 51 audit times)
+        qlo[k], qhi[k] = -PolytopeLP(A, b).maximise(-H[k])[1], PolytopeLP(A, b).maximise(H[k])[1]
     if not (np.all(np.isfinite(qlo)) and np.all(np.isfinite(qhi))):
         # unbounded (or empty) in q(t_k): no finite range to search; a caller that drops rows (prune_rows)
         # then keeps the row, as for any failed oracle LP
@@ -695,6 +699,14 @@ def _derivative_coefficients(system: System) -> list[np.ndarray]:
     return out
 
 
+def _interval_coefficients(R: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """The Bernstein coefficient rows (intervals, degree + 1, n), on each interval [s_j, s_j+1] of the
+    sorted s in [0, 1], of the polynomial whose global coefficient rows are R (`_bernstein_to_interval`)."""
+    if len(R) == 1:  # a constant: its one coefficient on every interval
+        return np.repeat(R[None], len(s) - 1, axis=0)
+    return np.stack([_bernstein_to_interval(len(R) - 1, a, b) @ R for a, b in zip(s[:-1], s[1:])])
+
+
 def _ranges(lp: PolytopeLP, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(min, max) of c . omega over P for every row c of C: `PolytopeLP.ranges` without fetching the
     argmax (only the optimal values are needed; about 40 % of the time per LP went to the solution's
@@ -728,17 +740,24 @@ def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.nda
         raise ValueError("times must be sorted and span [0, T]")
     lp = PolytopeLP(A, b)
     rows = _derivative_coefficients(system)  # q', q'', q''', q''''
-    per = np.empty(len(times) - 1)
-    for j, (t0, t1) in enumerate(zip(times[:-1], times[1:])):
-        peak = []
-        for k in (0, 1, 3):
-            R = rows[k]
-            local = _bernstein_to_interval(len(R) - 1, t0 / system.T, t1 / system.T) @ R if len(R) > 1 else R
-            lo, hi = _ranges(lp, local)
-            peak.append(float(np.max(np.maximum(np.abs(lo), np.abs(hi)))))
-        qd, qdd, q4 = peak
-        M = p.inertia * q4 + p.gravity_torque * (qdd + qd**2)
-        per[j] = max(at_times[j], at_times[j + 1]) + M * (t1 - t0) ** 2 / 8.0
+    peak = []  # for q', q'' and q'''': per interval, the largest |Bernstein coefficient| over P
+    for k in (0, 1, 3):
+        local = _interval_coefficients(rows[k], times / system.T)  # (intervals, degree + 1, n)
+        J, width = local.shape[:2]
+        # an interval's first coefficient is its start value, which is the last coefficient of the interval
+        # before: one LP pair serves both (a quarter fewer LPs)
+        own = np.ones((J, width), dtype=bool)
+        if width > 1:
+            own[1:, 0] = False
+        lo, hi = _ranges(lp, local[own])
+        mag = np.zeros((J, width))
+        mag[own] = np.maximum(np.abs(lo), np.abs(hi))
+        if width > 1:
+            mag[1:, 0] = mag[:-1, -1]
+        peak.append(mag.max(axis=1))
+    qd, qdd, q4 = peak
+    M = p.inertia * q4 + p.gravity_torque * (qdd + qd**2)
+    per = np.maximum(at_times[:-1], at_times[1:]) + M * np.diff(times) ** 2 / 8.0
     return float(per.max()), per
 
 

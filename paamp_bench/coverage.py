@@ -148,7 +148,8 @@ def load_reference(system: System) -> dict[str, np.ndarray]:
 
 
 def coverage(library, reference: dict[str, np.ndarray]) -> dict:
-    """Fraction of each reference sample inside the union of the library's polytopes, with standard errors."""
+    """Fraction of each reference sample inside the union of the library's polytopes, with standard errors;
+    `by_torque`: the sample of W_d split by its peak torque (`coverage_by_torque`)."""
     out = {}
     for region, pts in reference.items():
         inside = np.zeros(len(pts), dtype=bool)
@@ -158,8 +159,30 @@ def coverage(library, reference: dict[str, np.ndarray]) -> dict:
         name = "coverage_of_W_d" if region == "all" else f"coverage_near_{region}"
         out[name] = p
         out[f"{name}_se"] = float(np.sqrt(p * (1 - p) / len(pts)))
+        if region == "all":
+            out["by_torque"] = coverage_by_torque(library.system, pts, inside)
     out["reference_points"] = int(len(reference["all"]))
     return out
+
+
+# upper edges of the peak-torque layers (max over t of |u(t)| / u_max) that coverage is split into; the
+# last layer, above 1, is outside every library proved for all t
+TORQUE_LAYERS = (0.9, 0.95, 0.97, 0.98, 0.99, 1.0)
+
+
+def coverage_by_torque(system: System, pts: np.ndarray, inside: np.ndarray) -> list[dict]:
+    """The reference points of W_d by layer of their peak torque over the segment (`peak_torque_ratio`, at
+    `CEILING_TIMES` times): per layer (above, upto], its share of the sample and the fraction of it that
+    the library covers (None where the layer is empty). Where a library loses coverage: a margin below
+    u_max, or a band that follows sin loosely, shows as coverage falling in the top layers."""
+    peak = peak_torque_ratio(system, pts)
+    edges = (0.0,) + TORQUE_LAYERS + (np.inf,)
+    layers = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (peak > lo) & (peak <= hi) if lo > 0 else peak <= hi
+        layers.append({"above": lo, "upto": None if np.isinf(hi) else hi, "share": float(sel.mean()),
+                       "covered": float(inside[sel].mean()) if sel.any() else None})
+    return layers
 
 
 def direct_path(system_id: int) -> Path:
@@ -184,20 +207,26 @@ def ceiling_path(system_id: int) -> Path:
     return REFERENCE_DIR / f"system-{system_id}-ceiling.json"
 
 
+def peak_torque_ratio(system: System, pts: np.ndarray, times: int = CEILING_TIMES) -> np.ndarray:
+    """Per point, max of |u(t)| / u_max over `times` uniform times on [0, T] (a lower bound on the peak
+    over all t, exact to the grid's resolution)."""
+    seg, t = system.segment, np.linspace(0.0, system.T, times)
+    Q, G = seg.q_rows(t), seg.qdd_rows(t)
+    p = seg.pendulum
+    peak = np.empty(len(pts))
+    for start in range(0, len(pts), 500):
+        x = pts[start:start + 500]
+        u = p.inertia * (x @ G.T) + p.gravity_torque * np.sin(x @ Q.T)
+        peak[start:start + 500] = np.abs(u).max(axis=1)
+    return peak / system.u_max
+
+
 def continuous_share(system: System, pts: np.ndarray, times: int = CEILING_TIMES) -> float:
     """Fraction of the points with |u(t)| <= u_max at `times` uniform times on [0, T]. A point that fails
     at one of them is outside {omega : |u(t, omega)| <= u_max for all t}, so on a uniform sample of W_d
     this is an upper bound (up to the sample's error) on the share of W_d that any library proved for
     all t can cover."""
-    seg, t = system.segment, np.linspace(0.0, system.T, times)
-    Q, G = seg.q_rows(t), seg.qdd_rows(t)
-    p = seg.pendulum
-    ok = np.empty(len(pts), dtype=bool)
-    for start in range(0, len(pts), 500):
-        x = pts[start:start + 500]
-        u = p.inertia * (x @ G.T) + p.gravity_torque * np.sin(x @ Q.T)
-        ok[start:start + 500] = np.abs(u).max(axis=1) <= system.u_max * (1.0 + 1e-12)
-    return float(ok.mean())
+    return float(np.mean(peak_torque_ratio(system, pts, times) <= 1.0 + 1e-12))
 
 
 def write_ceiling(system: System, times: int = CEILING_TIMES) -> Path:

@@ -453,14 +453,17 @@ def decompose(system: System | int, method: str = DEFAULT_METHOD, seed: int = 0,
 # the region budgets of the band methods (`iris.SeedingSettings`), and the continuous method's times:
 # 41 uniform times need margins of about 2 % of u_max for the interpolation bound (docs/formats.md)
 ELLIPSOID_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "certified-band"}
-# target_all 1: grow until the budget. The seed pool holds only points with a 5 % torque margin, and the
-# held-out coverage missing at its 0.95 target lies mostly outside it: on system 4 (chords), 10.5 of the
-# 15.1 points not covered have |u| > 0.95 u_max at a sample; growing on to 200 regions gave 0.849 -> 0.875
-CONTINUOUS_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "grow", "target_all": 1.0}
+# grow to the budget: the seed pool holds only points with a 5 % torque margin, and the held-out coverage
+# missing at its 0.95 target lies mostly outside it (system 4, chords: 10.5 of the 15.1 points not covered
+# have |u| > 0.95 u_max at a sample; growing on to 200 regions gave 0.849 -> 0.875). `grow_on` seeds to the
+# targets first and only then on to the budget: `target_all` 1 starved the near pools (near x0 and xf fell
+# by up to 5.7 points on systems 3, 4, 7, 8)
+CONTINUOUS_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "grow", "grow_on": True}
 CONTINUOUS_BAND_TIMES = 41
 # chords per band side where sin keeps one curvature (`certify.band_rows`): measured on 10 committed seeds of
 # system 7, a region holds 1.15 % of W_d with the single band row, 2.19 % with 2 chords, 2.40 % with 3
 CONTINUOUS_BAND_PIECES = 3
+CONTINUOUS_BAND_MVIE_GAP = 1e-4  # `BandSettings.mvie_gap`
 MVIE_SOLVER_NAMES = {"clarabel": "Clarabel (through cvxpy): log-det cone program",
                      "barrier": "iris.mvie_barrier: log-det and second-order-cone barrier, damped Newton (numpy)"}
 
@@ -488,7 +491,7 @@ def _decompose_iris(system: System, method: str, seed: int, workers: int, progre
         settings, seeding = BandSettings(), SeedingSettings(**ELLIPSOID_BAND_SEEDING)
     else:
         settings = BandSettings(times=CONTINUOUS_BAND_TIMES, prune=False, mvie="barrier", contain_seed=True,
-                                pieces=CONTINUOUS_BAND_PIECES)
+                                pieces=CONTINUOUS_BAND_PIECES, mvie_gap=CONTINUOUS_BAND_MVIE_GAP)
         seeding = SeedingSettings(**CONTINUOUS_BAND_SEEDING)
     if max_polytopes is not None:  # a larger (or smaller) budget of the same method: the library-size family
         seeding = replace(seeding, max_polytopes=int(max_polytopes))

@@ -154,6 +154,33 @@ def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.
     return pd.DataFrame(rows)
 
 
+def _layer_label(layer: dict) -> str:
+    if layer["upto"] is None:
+        return f"> {layer['above']:g}"
+    return f"<= {layer['upto']:g}" if layer["above"] == 0 else f"{layer['above']:g}-{layer['upto']:g}"
+
+
+def table_coverage_layers(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.DataFrame:
+    """Per system and library: the covered share of each peak-torque layer of the reference sample of
+    W_d (`coverage.coverage_by_torque`), in %, with each layer's share of W_d in the header row's system
+    line (the sample, not the library, fixes it)."""
+    rows = []
+    for sid in SYSTEMS:
+        shares = None
+        for role, facts in facts_by_role.items():
+            layers = ((facts.get(sid) or {}).get("coverage") or {}).get("by_torque")
+            if not layers:
+                continue
+            if shares is None:
+                shares = {"W #": sid, "library": "share of W_d"}
+                shares.update({_layer_label(x): _fmt(100 * x["share"], 3) for x in layers})
+                rows.append(shares)
+            row = {"W #": sid, "library": role}
+            row.update({_layer_label(x): "" if x["covered"] is None else _fmt(100 * x["covered"], 3) for x in layers})
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def table_ii(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
     sts = c[(c.method == "sts") & ~c.precondition & ~c.learn & c.lmax.isin([9.0, 300.0])]
@@ -578,7 +605,8 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "sts_learning": table_sts_learning(cells), "replanning": table_replanning(every),
             "query_sets": table_query_sets(every), "first_plan_length": table_first_plan_length(every),
             "decompositions": table_decompositions(cells), "scaling": table_scaling(cells),
-            "direct": table_direct(every), "peers": table_peers(cells)}
+            "direct": table_direct(every), "peers": table_peers(cells),
+            "coverage_layers": table_coverage_layers({role: library_facts(role) for role in LIBRARY_ROLES})}
 
 
 # The report's table sections in order: (table name in tables(), heading, one explanatory paragraph).
@@ -675,6 +703,14 @@ SECTIONS = (
      "backward 2 with 64 directions; forward polygons up to 6 segments deep with 32 directions, the meet in the "
      "middle; relax off). `forward=0` is the previous round's default, `backward=1,directions=16` the one before "
      "it. With `forward` on, `backward` changes where forward and backward polygons meet as well as the node test."),
+    ("coverage_layers", "Where the libraries lose coverage: W_d by peak torque",
+     "The held-out reference sample of W_d split by each point's peak torque over its segment, max over t of "
+     "|u(t)| / u_max at 2001 uniform times (`coverage.coverage_by_torque`). The `share of W_d` row gives each "
+     "layer's share of the sample (in %); the library rows the share of that layer their polytopes cover (in "
+     "%). A point of the last layer breaks the torque limit between the samples: no library proved for all t "
+     "(`continuous`) can cover it, and a library that does is sound at the samples only. A library proved with "
+     "a margin mu below u_max at its times (`continuous`, about 1-2 % of u_max) covers little of the layers "
+     "above 1 - mu."),
     ("decompositions", "The libraries on the same queries",
      "`default` (method `ellipsoid-band`): IRIS's alternation of cut and maximum-volume inscribed ellipsoid "
      "with the cut made of band rows, at most four per sample, q-interval rows the exact oracle shows are not "
@@ -939,6 +975,49 @@ def plot_libraries(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     return _save(fig, out_dir / "libraries.png")
 
 
+def plot_coverage_layers(out_dir: Path) -> Path | None:
+    """One panel per system: the covered share of each peak-torque layer of W_d (`table_coverage_layers`),
+    a line per library, with the layers' shares of W_d as grey bars behind them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_role = {role: library_facts(role) for role in LIBRARY_ROLES}
+    fig, axes = plt.subplots(2, 4, figsize=(14, 6.4), sharey=True)
+    drawn = False
+    for ax, sid in zip(axes.ravel(), SYSTEMS):
+        labels = None
+        for i, role in enumerate(LIBRARY_ROLES):
+            layers = ((by_role[role].get(sid) or {}).get("coverage") or {}).get("by_torque")
+            if not layers:
+                continue
+            x = np.arange(len(layers))
+            if labels is None:
+                labels = [_layer_label(layer) for layer in layers]
+                ax.bar(x, [100 * layer["share"] for layer in layers], color="0.85", width=0.7,
+                       label="share of W_d (%)")
+            y = [np.nan if layer["covered"] is None else 100 * layer["covered"] for layer in layers]
+            ax.plot(x, y, marker="o", ms=3, color=f"C{i}", label=role)
+            drawn = True
+        if labels is not None:
+            ax.set_xticks(np.arange(len(labels)), labels, rotation=45, fontsize=7)
+        ax.set_title(f"system {sid}", fontsize=9)
+        ax.set_ylim(0, 100)
+        ax.grid(True, alpha=0.3)
+    if not drawn:
+        plt.close(fig)
+        return None
+    for ax in axes[:, 0]:
+        ax.set_ylabel("covered (% of the layer)")
+    for ax in axes[1]:
+        ax.set_xlabel("peak |u| / u_max over the segment")
+    labelled = [ax for ax in axes.ravel() if ax.get_legend_handles_labels()[0]]
+    labelled[0].legend(fontsize=7)  # every panel has the same libraries: one legend, on the first drawn
+    fig.suptitle("where coverage is lost: W_d by peak torque (held-out sample, 2001 times)", fontsize=10)
+    return _save(fig, out_dir / "coverage-layers.png")
+
+
 def _proved_infeasible_upto(r) -> int:
     """The largest horizon a bnb record proved infeasible (0 if none), from its per-horizon log."""
     proved = [h["l"] for h in (r.per_horizon if isinstance(r.per_horizon, list) else [])
@@ -1007,6 +1086,7 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
     pp = plot_performance_profile(every, plots)
     sc = plot_scaling(cells, plots)
     lb = plot_libraries(cells, plots)
+    cl = plot_coverage_layers(plots)
     parts += ["## Plots\n"]
     if pp:
         parts += [f"![performance profile](plots/{pp.name})\n"]
@@ -1014,6 +1094,8 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
         parts += [f"![scaling families](plots/{sc.name})\n"]
     if lb:
         parts += [f"![libraries](plots/{lb.name})\n"]
+    if cl:
+        parts += [f"![coverage by peak torque](plots/{cl.name})\n"]
     for a, b in zip(tr, ph):
         parts += [f"![{a.stem}](plots/{a.name}) ![{b.stem}](plots/{b.name})\n"]
     unstable = cells[~cells.stable]

@@ -201,8 +201,8 @@ def test_mvie_of_a_box_is_its_inscribed_axis_ellipsoid():
 def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel(monkeypatch):
     """The dedicated barrier MVIE: a box's inscribed axis ellipsoid (known answer), and on committed
     polytopes of three libraries (30-170 rows, thin band polytopes among them) the cone program's
-    optimum as Clarabel finds it (log det B within 1e-5, centre within 1e-3 of the polytope's scale),
-    strictly inside (|B a_i| + a_i . d <= b_i), by the barrier itself: its Clarabel fallback is
+    optimum as Clarabel finds it (log det B within 1e-5, centre within 1e-3 of the polytope's scale;
+    with gap 1e-4, log det B at most that gap below), strictly inside (|B a_i| + a_i . d <= b_i), by the barrier itself: its Clarabel fallback is
     disabled (before the stall rule, 2 of these 12 polytopes went to it)."""
     import paamp_bench.iris as iris
     from paamp_bench.iris import mvie, mvie_barrier
@@ -226,6 +226,10 @@ def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel(monkeypatch)
             assert np.linalg.slogdet(B2)[1] == pytest.approx(np.linalg.slogdet(B1)[1], abs=1e-5)
             assert np.abs(d2 - d1).max() <= 1e-3 * np.abs(np.linalg.eigvalsh(B1)).max()
             assert np.all(np.linalg.norm(A @ B2, axis=1) + A @ d2 <= b + 1e-12)
+            # the continuous build's looser gap: log det B within it (plus Clarabel's accuracy) below
+            d3, B3 = mvie_barrier(A, b, gap=1e-4)
+            assert -1e-4 - 1e-5 <= np.linalg.slogdet(B3)[1] - np.linalg.slogdet(B1)[1] <= 1e-5
+            assert np.all(np.linalg.norm(A @ B3, axis=1) + A @ d3 <= b + 1e-12)
 
 
 @pytest.mark.parametrize("pieces", [1, 3])
@@ -357,6 +361,62 @@ def test_continuous_bound_is_above_the_dense_truth(role, rng):
         assert dense <= bound + 1e-7
         assert bound <= 1.25 * dense
         assert np.all(per >= np.maximum(table[i][:-1], table[i][1:]))
+
+
+def test_continuous_bound_equals_the_interval_by_interval_computation(rng):
+    """`continuous_bound` takes one LP pair per shared interval end (an interval's first Bernstein
+    coefficient is the value at its start, the previous interval's last): per interval it equals the
+    plain computation that restricts each derivative to that interval alone and takes every
+    coefficient's range by its own LPs, on uneven times, for n = 5 (q'''' constant) and n = 6."""
+    from paamp_bench.certify import _bernstein_to_interval, _derivative_coefficients, continuous_bound
+    from paamp_bench.lp import PolytopeLP
+
+    for sid in (3, 7):
+        lib = load_library(library_path(sid, "continuous"), sid)
+        s, p = lib.system, lib.system.pendulum
+        times = np.concatenate([[0.0], np.sort(rng.uniform(0, s.T, 9)), [s.T]])
+        at = rng.uniform(0.3, 0.4, len(times))
+        rows = _derivative_coefficients(s)
+        for i in rng.choice(lib.m, 2, replace=False):
+            A, b = lib.polytope(int(i))
+            lp = PolytopeLP(A, b)
+            expect = []
+            for t0, t1 in zip(times[:-1], times[1:]):
+                peak = []
+                for k in (0, 1, 3):
+                    R = rows[k]
+                    local = _bernstein_to_interval(len(R) - 1, t0 / s.T, t1 / s.T) @ R if len(R) > 1 else R
+                    lo, hi = lp.ranges(local)
+                    peak.append(np.max(np.maximum(np.abs(lo), np.abs(hi))))
+                qd, qdd, q4 = peak
+                M = p.inertia * q4 + p.gravity_torque * (qdd + qd**2)
+                expect.append(max(at[len(expect)], at[len(expect) + 1]) + M * (t1 - t0) ** 2 / 8)
+            bound, per = continuous_bound(s, A, b, times, at)
+            assert per == pytest.approx(expect, rel=1e-9, abs=1e-12) and bound == pytest.approx(max(expect))
+
+
+def test_logdet_hessian_is_the_kron_form_and_the_finite_difference_hessian(rng):
+    """`iris.logdet_hessian`: the Hessian of -log det B in B's upper-triangle entries, against
+    P^T (B^-1 kron B^-1) P (vec(B) = P beta) and against central differences of -log det B."""
+    from paamp_bench.iris import logdet_hessian
+
+    for n in (2, 5, 6):
+        rows, cols = np.triu_indices(n)
+        p = len(rows)
+        index = np.zeros((n, n), dtype=int)
+        index[rows, cols] = index[cols, rows] = np.arange(p)
+        P = np.zeros((n * n, p))
+        P[np.arange(n * n), index.ravel()] = 1.0
+        X = rng.normal(size=(n, n))
+        B = X @ X.T + n * np.eye(n)
+        H = logdet_hessian(np.linalg.inv(B))
+        assert H == pytest.approx(P.T @ np.kron(np.linalg.inv(B), np.linalg.inv(B)) @ P, abs=1e-14)
+        beta, h = B[rows, cols], 1e-4
+        f = lambda v: -np.linalg.slogdet(v[index])[1]  # noqa: E731
+        E = np.eye(p) * h
+        fd = np.array([[(f(beta + E[k] + E[l]) - f(beta + E[k] - E[l]) - f(beta - E[k] + E[l])
+                         + f(beta - E[k] - E[l])) / (4 * h * h) for l in range(p)] for k in range(p)])
+        assert H == pytest.approx(fd, abs=1e-5)
 
 
 # ---- ellipsoid-grown band polytopes -----------------------------------------------------------------

@@ -96,3 +96,35 @@ def test_continuous_share_agrees_with_the_model_and_with_the_continuous_proof(rn
     assert continuous_share(s, inside) == 1.0
     stored = read_ceiling(7)
     assert stored["share_all"] == continuous_share(s, load_reference(s)["all"], stored["grid_times"])
+
+
+def test_coverage_by_torque_splits_w_d_by_its_peak_torque():
+    """`coverage.coverage_by_torque` through `coverage`: the layers' shares sum to 1 and equal the shares of
+    the peak torque by the segment model's own torque on the same 2001 times (an independent path); a
+    library that holds exactly the points of peak <= 0.95 u_max covers all of the layers up to 0.95 and
+    none above; the committed continuous library of system 7 (proved within u_max for every t) covers
+    nothing of the layer above 1."""
+    from types import SimpleNamespace
+
+    from paamp_bench.coverage import CEILING_TIMES, TORQUE_LAYERS
+    from paamp_bench.library import library_path, load_library
+
+    s = SYSTEMS[7]
+    ref = load_reference(s)
+    pts = ref["all"][:800]
+    t = np.linspace(0.0, s.T, CEILING_TIMES)
+    peak = np.array([np.abs(s.segment.torque(p, t)).max() for p in pts]) / s.u_max
+    fake = SimpleNamespace(system=s, contains=lambda x: (np.abs(s.segment.torque(x, t)).max(axis=1)
+                                                        <= 0.95 * s.u_max)[:, None])
+    layers = coverage(fake, {"all": pts})["by_torque"]
+    edges = (0.0,) + TORQUE_LAYERS + (np.inf,)
+    assert [x["above"] for x in layers] == list(edges[:-1]) and layers[-1]["upto"] is None
+    assert sum(x["share"] for x in layers) == pytest.approx(1.0)
+    for x, lo, hi in zip(layers, edges[:-1], edges[1:]):
+        assert x["share"] == pytest.approx(np.mean((peak > lo) & (peak <= hi)), abs=1e-12)
+        if x["covered"] is not None:
+            assert x["covered"] == (1.0 if hi <= 0.95 else 0.0)
+    assert layers[-1]["share"] > 0  # W_d has points that break the limit between the samples
+    lib = load_library(library_path(7, "continuous"), 7)
+    top = coverage(lib, {"all": ref["all"][:3000]})["by_torque"][-1]
+    assert top["share"] > 0 and top["covered"] == 0.0

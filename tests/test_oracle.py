@@ -126,3 +126,29 @@ def test_oracle_refuses_an_unbounded_polytope_and_pruning_keeps_the_row():
         torque_within(s, A[1:-1], b[1:-1], s.u_max)  # no upper bound on q0
     A2, b2 = prune_rows(s, A, b, np.array([2 * n, 0]), s.u_max)
     assert len(b2) == 2 * n and np.allclose(A2, A[:2 * n])  # row 0 kept (needed), the loose copy dropped
+
+
+def test_a_range_lp_that_fails_warm_is_solved_again_cold(monkeypatch):
+    """The oracle's q ranges come from one warm-started LP object; where one of them ends in a solver error
+    (NaN; seen on 1 of 191 polytopes of a continuous build, where the cold LP is optimal) that range is
+    solved again on a fresh LP, and the torque range is the one the oracle gives without the failure."""
+    from paamp_bench.certify import fast_torque_range
+    from paamp_bench.library import library_path, load_library
+    from paamp_bench.lp import PolytopeLP
+
+    lib = load_library(library_path(8), 8)
+    s, (A, b) = lib.system, lib.polytope(3)
+    times = np.linspace(0.0, s.T, 21)
+    expect = fast_torque_range(s, A, b, times)[0]
+    plain = PolytopeLP.ranges
+
+    def failing(self, C):
+        lo, hi = plain(self, C)
+        if len(C) == len(times):  # the oracle's range call: two of its LPs fail
+            lo[4], hi[9] = np.nan, np.nan
+        return lo, hi
+
+    monkeypatch.setattr(PolytopeLP, "ranges", failing)
+    got = fast_torque_range(s, A, b, times)[0]
+    assert got.worst == pytest.approx(expect.worst, abs=1e-12)
+    assert np.allclose(got.u_hi, expect.u_hi, atol=1e-12) and np.allclose(got.u_lo, expect.u_lo, atol=1e-12)
