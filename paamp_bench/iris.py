@@ -423,9 +423,9 @@ class BandSettings:
     contain_seed: bool = False
     # chords per band side where sin keeps one curvature on a time's interval (`certify.band_rows`); 1: the band
     pieces: int = 1
-    # the barrier MVIE's bound on the gap in log det B. 1e-4 is 200x below the growth's stopping tolerance
-    # (log 1.02) and gave the same regions to 4 digits of their W_d share on 8 seeds of system 7, 15 % faster
-    # than 1e-6 (three fewer centrings)
+    # the barrier MVIE's bound on the gap in log det B. continuous-band uses 1e-4 (`decompose`), 200x below
+    # the growth's stopping tolerance log 1.02: on 8 seeds of system 7 the same regions to 4 digits of their
+    # W_d share as with 1e-6, 15 % faster (three fewer centrings)
     mvie_gap: float = 1e-6
 
 
