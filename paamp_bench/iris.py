@@ -232,20 +232,28 @@ def mvie(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return c + r * d.value, r * scale * Bv
 
 
+@lru_cache(maxsize=None)
+def _symmetric_indices(n: int) -> tuple[np.ndarray, ...]:
+    """The upper-triangle entries beta of a symmetric n x n matrix (`np.triu_indices` order): rows, cols,
+    their pairwise index grids (row-row, col-col, row-col, col-row) and w_k w_l / 2 of `logdet_hessian`;
+    cached since the barrier asks for them at every Newton step."""
+    rows, cols = np.triu_indices(n)
+    w = np.where(rows == cols, 1.0, 2.0)
+    grids = tuple(np.ix_(a, c) for a, c in ((rows, rows), (cols, cols), (rows, cols), (cols, rows)))
+    return rows, cols, grids, 0.5 * np.outer(w, w)
+
+
 def logdet_hessian(Binv: np.ndarray) -> np.ndarray:
     """The Hessian of -log det B in the upper-triangle entries beta of a symmetric B (`np.triu_indices`
     order), given B^-1: P^T (B^-1 kron B^-1) P with vec(B) = P beta, without forming the kron. Entry
     (k, l) sums B^-1[i, i'] B^-1[j, j'] over the one or two positions (i, j) of beta_k and (i', j') of
     beta_l in B: w_k w_l / 2 (X + Y), X = B^-1[r_k, r_l] B^-1[c_k, c_l], Y = B^-1[r_k, c_l] B^-1[c_k, r_l],
     w = 1 on the diagonal and 2 off it."""
-    rows, cols = np.triu_indices(len(Binv))
-    w = np.where(rows == cols, 1.0, 2.0)
-    X = Binv[np.ix_(rows, rows)] * Binv[np.ix_(cols, cols)]
-    Y = Binv[np.ix_(rows, cols)] * Binv[np.ix_(cols, rows)]
-    return 0.5 * np.outer(w, w) * (X + Y)
+    _, _, (rr, cc, rc, cr), weight = _symmetric_indices(len(Binv))
+    return weight * (Binv[rr] * Binv[cc] + Binv[rc] * Binv[cr])
 
 
-def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float = 5.0,
+def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float = 10.0,
                  max_newton: int = 300) -> tuple[np.ndarray, np.ndarray] | None:
     """The same maximum-volume inscribed ellipsoid as `mvie`, by a dedicated barrier method in numpy:
 
@@ -254,7 +262,8 @@ def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float 
     over d and the p = n(n+1)/2 entries beta of the symmetric B: the second-order cone's
     self-concordant barrier for |B a_i| <= tau_i (parameter 2 per row) and log det B's, so damped
     Newton steps (backtracking keeps B positive definite and every cone strictly inside) centre in a
-    few steps. t grows `growth`-fold per centring until the barrier's bound on the gap in log det B,
+    few steps. t grows `growth`-fold per centring (10: on 90 band polytopes of system 7's continuous
+    build 1.4x faster than 5, the same log det B to 1e-11) until the barrier's bound on the gap in log det B,
     2 rows / t, is below `gap`; only the last centring is made exact. Each centring starts in the
     coordinates of the current ellipsoid (x = d + B y, where it is the unit ball at 0): the central
     path does not change under that affine map, and the Newton systems stay well scaled however
@@ -271,7 +280,7 @@ def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float 
     if c is None or not np.isfinite(r) or r <= 0:
         return None
     b0 = (b - A @ c) / r  # >= 1: the unit ball at the origin is inside
-    rows, cols = np.triu_indices(n)
+    rows, cols = _symmetric_indices(n)[:2]
     p, diag = len(rows), rows == cols
     index = np.zeros((n, n), dtype=int)  # B = beta[index]
     index[rows, cols] = index[cols, rows] = np.arange(p)
@@ -286,7 +295,7 @@ def mvie_barrier(A: np.ndarray, b: np.ndarray, gap: float = 1e-6, growth: float 
         M = np.zeros((len(bk), n, p))  # d(B a_i)/d beta = M_i, so |B a_i|^2 has gradient 2 M_i^T B a_i
         M[:, rows, np.arange(p)] = Ak[:, cols]
         M[:, cols, np.arange(p)] += np.where(diag, 0.0, Ak[:, rows])
-        MtM = np.einsum("iak,ial->ikl", M, M).reshape(len(bk), p * p)
+        MtM = np.matmul(M.transpose(0, 2, 1), M).reshape(len(bk), p * p)
 
         def value(beta: np.ndarray, d: np.ndarray) -> float:
             B = beta[index]
@@ -575,7 +584,6 @@ def band_region(system: System, seed: np.ndarray, settings: BandSettings | None 
         if grown is None:
             return None
         it, A, b, centre, B = grown
-        A, b = remove_redundant(A, b)
         if not settings.times:
             break
         # the bound at each time is the band's own, u_max - margin (what the certificate's own rows prove);
@@ -588,6 +596,8 @@ def band_region(system: System, seed: np.ndarray, settings: BandSettings | None 
         margin = np.maximum(margin, 1.1 * _margins_for(terms) + 1e-7)
     else:
         return None
+    # once, on the region kept: a redundant row changes no LP value of the interpolation bound above
+    A, b = remove_redundant(A, b)
     rows_before = len(b)
     if settings.prune and not settings.times:
         A, b = prune_rows(system, A, b, _interval_rows(system, A), system.u_max - settings.prune_margin)

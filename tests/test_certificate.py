@@ -230,6 +230,9 @@ def test_barrier_mvie_is_a_known_ellipsoid_and_agrees_with_clarabel(monkeypatch)
             d3, B3 = mvie_barrier(A, b, gap=1e-4)
             assert -1e-4 - 1e-5 <= np.linalg.slogdet(B3)[1] - np.linalg.slogdet(B1)[1] <= 1e-5
             assert np.all(np.linalg.norm(A @ B3, axis=1) + A @ d3 <= b + 1e-12)
+            # the central path does not depend on how fast t grows: 5-fold steps end at the same optimum
+            d4, B4 = mvie_barrier(A, b, growth=5.0)
+            assert np.linalg.slogdet(B4)[1] == pytest.approx(np.linalg.slogdet(B2)[1], abs=1e-6)
 
 
 @pytest.mark.parametrize("pieces", [1, 3])
