@@ -707,20 +707,66 @@ def _interval_coefficients(R: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.stack([_bernstein_to_interval(len(R) - 1, a, b) @ R for a, b in zip(s[:-1], s[1:])])
 
 
-def _ranges(lp: PolytopeLP, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(min, max) of c . omega over P for every row c of C: `PolytopeLP.ranges` without fetching the
-    argmax (only the optimal values are needed; about 40 % of the time per LP went to the solution's
-    transfer). An LP that does not end optimal gives inf, so the bound that uses it is not proved."""
+def _support_value(lp: PolytopeLP, c: np.ndarray) -> float:
+    """max of c . omega over P, the optimal value only (fetching the argmax took about 40 % of the time
+    per LP); inf when the LP does not end optimal, so that a bound using it is not proved."""
     import highspy
 
-    h, out = lp.h, np.empty((2, len(C)))
-    for side, sign in ((0, -1.0), (1, 1.0)):
-        for i, c in enumerate(C):
-            h.changeColsCost(lp.n, lp._idx, sign * np.asarray(c, dtype=float))
-            h.run()
-            ok = h.getModelStatus() == highspy.HighsModelStatus.kOptimal
-            out[side, i] = sign * h.getObjectiveValue() if ok else sign * np.inf
-    return out[0], out[1]
+    lp.h.changeColsCost(lp.n, lp._idx, np.asarray(c, dtype=float))
+    lp.h.run()
+    return lp.h.getObjectiveValue() if lp.h.getModelStatus() == highspy.HighsModelStatus.kOptimal else np.inf
+
+
+def _ranges(lp: PolytopeLP, C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) of c . omega over P for every row c of C (`_support_value`): all minima first, then
+    all maxima, so that each LP starts from a basis of the same sense."""
+    lo = np.array([-_support_value(lp, -c) for c in C])
+    return lo, np.array([_support_value(lp, c) for c in C])
+
+
+# intervals per group in `_interval_peaks`: on three polytopes of system 7's continuous library (40
+# intervals) groups of 4, 5, 8 and 10 needed 49 %, 44 %, 40 % and 41 % of the LPs of solving every coefficient
+PEAK_GROUP = 8
+
+
+def _interval_peaks(lp: PolytopeLP, R: np.ndarray, s: np.ndarray, group: int = PEAK_GROUP) -> tuple[np.ndarray, int]:
+    """Per interval [s_j, s_j+1] of the sorted s in [0, 1]: the max over its Bernstein coefficients c_ij (of
+    the polynomial with global coefficient rows R) and over omega in P of |c_ij . omega|; and the LPs solved.
+
+    Exact, with fewer LPs than a pair per coefficient. The intervals are grouped `group` at a time, and
+    restricting a group's Bernstein form to one of its intervals takes convex combinations of the group's
+    coefficients (the subdivision matrix is nonnegative, its rows sum to 1), so the group's coefficient
+    ranges over P bound every interval coefficient's max and min. An interval solves its coefficients' LPs
+    in the order of those bounds and stops when the next bound is no larger than the largest value found:
+    no coefficient left can exceed it. An interval's first coefficient is its start value, the previous
+    interval's last, so a value solved there is reused."""
+    J, width = len(s) - 1, len(R)
+    if width == 1:  # a constant: one coefficient, the same on every interval
+        lo, hi = _ranges(lp, R)
+        return np.full(J, max(abs(lo[0]), abs(hi[0]))), 2
+    ends = np.unique(np.concatenate([s[::group], s[-1:]]))
+    groups = _interval_coefficients(R, ends)  # (groups, width, n)
+    group_lo, group_hi = (v.reshape(-1, width) for v in _ranges(lp, groups.reshape(-1, R.shape[1])))
+    lps, peaks, carried = 2 * group_lo.size, np.empty(J), {}
+    for j in range(J):
+        g = min(int(np.searchsorted(ends, s[j], side="right")) - 1, len(ends) - 2)
+        span = ends[g + 1] - ends[g]
+        S = _bernstein_to_interval(width - 1, (s[j] - ends[g]) / span, (s[j + 1] - ends[g]) / span)
+        local = S @ groups[g]
+        bounds = np.concatenate([S @ group_hi[g], -(S @ group_lo[g])])  # of max c . omega and max -c . omega
+        known = {(0, side): v for side, v in carried.items()}  # the start coefficient, solved before
+        best = max(known.values(), default=-np.inf)
+        for o in np.argsort(-bounds, kind="stable"):
+            if bounds[o] <= best:
+                break
+            i, side = int(o % width), int(o // width)
+            if (i, side) not in known:
+                known[(i, side)] = _support_value(lp, local[i] if side == 0 else -local[i])
+                lps += 1
+            best = max(best, known[(i, side)])
+        peaks[j] = best
+        carried = {side: v for (i, side), v in known.items() if i == width - 1}
+    return peaks, lps
 
 
 def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarray,
@@ -743,22 +789,8 @@ def continuous_bound(system: System, A: np.ndarray, b: np.ndarray, times: np.nda
     # simplex re-optimises from it 20 % faster than HiGHS' default dual (system 7, same values to 4e-15)
     lp.h.setOptionValue("simplex_strategy", 4)
     rows = _derivative_coefficients(system)  # q', q'', q''', q''''
-    peak = []  # for q', q'' and q'''': per interval, the largest |Bernstein coefficient| over P
-    for k in (0, 1, 3):
-        local = _interval_coefficients(rows[k], times / system.T)  # (intervals, degree + 1, n)
-        J, width = local.shape[:2]
-        # an interval's first coefficient is its start value, which is the last coefficient of the interval
-        # before: one LP pair serves both (a quarter fewer LPs)
-        own = np.ones((J, width), dtype=bool)
-        if width > 1:
-            own[1:, 0] = False
-        lo, hi = _ranges(lp, local[own])
-        mag = np.zeros((J, width))
-        mag[own] = np.maximum(np.abs(lo), np.abs(hi))
-        if width > 1:
-            mag[1:, 0] = mag[:-1, -1]
-        peak.append(mag.max(axis=1))
-    qd, qdd, q4 = peak
+    # for q', q'' and q'''': per interval, the largest |Bernstein coefficient| over P (`_interval_peaks`)
+    qd, qdd, q4 = (_interval_peaks(lp, rows[k], times / system.T)[0] for k in (0, 1, 3))
     M = p.inertia * q4 + p.gravity_torque * (qdd + qd**2)
     per = np.maximum(at_times[:-1], at_times[1:]) + M * np.diff(times) ** 2 / 8.0
     return float(per.max()), per

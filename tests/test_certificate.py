@@ -371,7 +371,7 @@ def test_continuous_bound_equals_the_interval_by_interval_computation(rng):
     coefficient is the value at its start, the previous interval's last): per interval it equals the
     plain computation that restricts each derivative to that interval alone and takes every
     coefficient's range by its own LPs, on uneven times, for n = 5 (q'''' constant) and n = 6."""
-    from paamp_bench.certify import _bernstein_to_interval, _derivative_coefficients, continuous_bound
+    from paamp_bench.certify import _bernstein_to_interval, _derivative_coefficients, _interval_peaks, continuous_bound
     from paamp_bench.lp import PolytopeLP
 
     for sid in (3, 7):
@@ -396,6 +396,13 @@ def test_continuous_bound_equals_the_interval_by_interval_computation(rng):
                 expect.append(max(at[len(expect)], at[len(expect) + 1]) + M * (t1 - t0) ** 2 / 8)
             bound, per = continuous_bound(s, A, b, times, at)
             assert per == pytest.approx(expect, rel=1e-9, abs=1e-12) and bound == pytest.approx(max(expect))
+            # the group bounds skip coefficients: q' on 40 intervals takes well under one LP pair each
+            fine = np.linspace(0.0, 1.0, 41)
+            peaks, lps = _interval_peaks(lp, rows[0], fine)
+            assert lps < 0.7 * 2 * 40 * (len(rows[0]) - 1)
+            full = [np.max(np.abs(np.concatenate(lp.ranges(_bernstein_to_interval(len(rows[0]) - 1, a, c) @ rows[0]))))
+                    for a, c in zip(fine[:-1], fine[1:])]
+            assert peaks == pytest.approx(full, rel=1e-9, abs=1e-12)
 
 
 def test_logdet_hessian_is_the_kron_form_and_the_finite_difference_hessian(rng):
