@@ -25,6 +25,7 @@ its interval (`band_cut`).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -675,13 +676,18 @@ def library_certificate(library, times: np.ndarray | None = None, workers: int |
 
 
 # ---- continuous time: between the certified times ----------------------------------------------------
+@lru_cache(maxsize=8192)
 def _bernstein_to_interval(degree: int, a: float, b: float) -> np.ndarray:
     """Matrix R with local Bernstein coefficients = R @ global ones, for p(s) restricted to s in [a, b]
-    and re-parameterised by u in [0, 1] (exact for polynomials of this degree)."""
+    and re-parameterised by u in [0, 1] (exact for polynomials of this degree). Kept per (degree, a, b),
+    read-only: a library's intervals are the same for every polytope, and the solve was 7 % of its
+    continuous certificate's time (system 7)."""
     from .model import bernstein
 
     u = np.linspace(0.0, 1.0, degree + 1)
-    return np.linalg.solve(bernstein(degree, u), bernstein(degree, a + (b - a) * u))
+    R = np.linalg.solve(bernstein(degree, u), bernstein(degree, a + (b - a) * u))
+    R.setflags(write=False)
+    return R
 
 
 def _derivative_coefficients(system: System) -> list[np.ndarray]:

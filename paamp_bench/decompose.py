@@ -458,10 +458,11 @@ ELLIPSOID_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "certified-ba
 # have |u| > 0.95 u_max at a sample; growing on to 200 regions gave 0.849 -> 0.875). `grow_on` seeds to the
 # targets first and only then on to the budget: `target_all` 1 starved the near pools (near x0 and xf fell
 # by up to 5.7 points on systems 3, 4, 7, 8)
-# The budget: 300 regions. Built with this round's faster regions, system 8 (budget 260, 231 kept) covers
-# 84.9 % of the held-out W_d in 171 s (82.4 % with 190 kept of 200), system 7 (300, 246 kept) 83.5 % in
-# 196 s (79.9 %); the pools' coverage then reaches 98 %, and each further region adds about 0.05 points
-CONTINUOUS_BAND_SEEDING = {"max_polytopes": 300, "free_fall_first": "grow", "grow_on": True}
+# The budget: 400 regions. System 7, the slowest to cover, alone on this machine: 300 regions (246 kept)
+# cover 83.5 % of the held-out W_d in 230 s with the certificate, 350 (279 kept) 84.4 % in 250 s, 400
+# (301 kept) 85.3 % in 295 s; seeding 4 regions per round instead of 2 was 14 s faster but covered 84.9 %.
+# Systems 1, 2, 5 and 6 run out of uncovered seed points before 300 regions
+CONTINUOUS_BAND_SEEDING = {"max_polytopes": 400, "free_fall_first": "grow", "grow_on": True}
 CONTINUOUS_BAND_TIMES = 41
 # chords per band side where sin keeps one curvature (`certify.band_rows`): measured on 10 committed seeds of
 # system 7, a region holds 1.15 % of W_d with the single band row, 2.19 % with 2 chords, 2.40 % with 3
