@@ -681,7 +681,7 @@ def _bernstein_to_interval(degree: int, a: float, b: float) -> np.ndarray:
     """Matrix R with local Bernstein coefficients = R @ global ones, for p(s) restricted to s in [a, b]
     and re-parameterised by u in [0, 1] (exact for polynomials of this degree). Kept per (degree, a, b),
     read-only: a library's intervals are the same for every polytope, and the solve was 7 % of its
-    continuous certificate's time (system 7)."""
+    continuous certificate's time (system 7, cProfile)."""
     from .model import bernstein
 
     u = np.linspace(0.0, 1.0, degree + 1)

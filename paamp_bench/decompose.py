@@ -458,10 +458,11 @@ ELLIPSOID_BAND_SEEDING = {"max_polytopes": 200, "free_fall_first": "certified-ba
 # have |u| > 0.95 u_max at a sample; growing on to 200 regions gave 0.849 -> 0.875). `grow_on` seeds to the
 # targets first and only then on to the budget: `target_all` 1 starved the near pools (near x0 and xf fell
 # by up to 5.7 points on systems 3, 4, 7, 8)
-# The budget: 400 regions. System 7, the slowest to cover, alone on this machine: 300 regions (246 kept)
-# cover 83.5 % of the held-out W_d in 230 s with the certificate, 350 (279 kept) 84.4 % in 250 s, 400
-# (301 kept) 85.3 % in 295 s; seeding 4 regions per round instead of 2 was 14 s faster but covered 84.9 %.
-# Systems 1, 2, 5 and 6 run out of uncovered seed points before 300 regions
+# The budget: 400 regions. System 7, the slowest to cover: 300 regions (246 kept) cover 83.5 % of the
+# held-out W_d in 230 s with the certificate, 350 (279 kept) 84.4 % in 250 s, 400 (301 kept) 85.3 % in 295 s
+# (these two trials had short profiling runs beside them; the committed build, alone: 270 s); seeding 4
+# regions per round instead of 2 was 14 s faster but covered 84.9 %. Systems 3 and 4 run out of uncovered
+# seed points at 380 and 367 regions, systems 1, 2, 5 and 6 before 300
 CONTINUOUS_BAND_SEEDING = {"max_polytopes": 400, "free_fall_first": "grow", "grow_on": True}
 CONTINUOUS_BAND_TIMES = 41
 # chords per band side where sin keeps one curvature (`certify.band_rows`): measured on 10 committed seeds of
