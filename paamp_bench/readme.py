@@ -58,7 +58,7 @@ def update_readme_section(tables: dict[str, pd.DataFrame], provenance: str, repo
             "**The field's peers: graphs of convex sets** (Drake, gcsopt; extended tier, 120 s; beside bnb, the "
             "fastest MILP and direct transcription on the swing-up)", "", _md(tables["peers"]), "",
             "**Scaling families** (exponent of t_solve in the library size m, rate per segment of fixed horizon "
-            "l; censored fit, 95 % bootstrap interval)", "", _md(tables["scaling"]), "",
+            "l or of layers L; censored fit, 95 % bootstrap interval)", "", _md(tables["scaling"]), "",
             f"Plots: [performance profile]({plots}/performance-profile.png), swing-ups "
             + ", ".join(f"[{k}]({plots}/trajectory-system-{k}.png)" for k in SYSTEMS)
             + "; phase portraits " + ", ".join(f"[{k}]({plots}/phase-system-{k}.png)" for k in SYSTEMS) + ".",

@@ -493,12 +493,18 @@ def _library_m(system_id: int, role: str) -> int | None:
 LIBRARY_SIZE_ROLES = r"^(?:ellipsoid-band-budget-\d+(?:-target-\d+)?-)?first-\d+$|^ellipsoid-band-budget-\d+(?:-target-\d+)?$"
 
 
+# the methods whose one model (or tree) holds L segment layers and answers for plans of at most L
+# segments: their size is the bound L (max_horizon), not a fixed horizon
+LAYER_METHODS = ("bnb-any", "layered-any-highs", "layered-min-highs", "gcs-drake", "gcs-gcsopt", "gcs-gcsopt-milp")
+
+
 def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
-    """The swing-up cells of the two scaling families, with `family` (library size | horizon) and `size`:
+    """The swing-up cells of the three scaling families, with `family` (library size | horizon | layers) and `size`:
     library size: a method at its default options on the default library's method at budget M (m its
     polytope count): the nested sub-libraries first-M of the default library, the default library itself,
     and the larger budgets ellipsoid-band-budget-M with their first-M, for the methods run on a sub-library;
-    horizon: a method with min_horizon = max_horizon = l (one fixed horizon), on the default library."""
+    horizon: a method with min_horizon = max_horizon = l (one fixed horizon), on the default library;
+    layers: a method of `LAYER_METHODS` at max_horizon = L and no other option changed, on the default library."""
     c = cells[~cells.in_set]
     sub = c.library_role.str.match(LIBRARY_SIZE_ROLES)
     on_sub = set(c[sub].method)
@@ -515,7 +521,13 @@ def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
     only_horizons = np.array([set(v) <= {"min_horizon", "max_horizon"} for v in l_fam.variant], dtype=bool)
     l_fam = l_fam[l_fam["size"].notna().to_numpy(dtype=bool) & only_horizons]
     l_fam["family"] = "horizon l"
-    out = pd.concat([m_fam, l_fam], ignore_index=True)
+    L_fam = _default(c)
+    L_fam = L_fam[L_fam.method.isin(LAYER_METHODS)].copy()
+    only_layers = np.array([set(v) <= {"max_horizon"} for v in L_fam.variant], dtype=bool)
+    L_fam["size"] = L_fam.options.map(lambda o: o.get("max_horizon"))
+    L_fam = L_fam[only_layers]
+    L_fam["family"] = "layers L"
+    out = pd.concat([m_fam, l_fam, L_fam], ignore_index=True)
     # an answer (a plan, or a proof that there is none) is timed by its t_solve; a timeout is censored at
     # its limit; errors and searches that ended without an answer (not_found) are left out
     out = out[out["size"].notna() & out.status.isin(["solved", "infeasible", "timeout"])].copy()
@@ -536,7 +548,8 @@ def table_scaling(cells: pd.DataFrame) -> pd.DataFrame:
     for (family, method), grp in f.groupby(["family", "method"]):
         log_size = family.startswith("library")
         fit = growth_fit(grp.t_family_ms + SHIFT_MS, grp["size"], grp.system, grp.censored, log_size)
-        what = "exponent: t ~ m^b" if log_size else "rate: t ~ e^(b l)"
+        what = "exponent: t ~ m^b" if log_size else "rate: t ~ e^(b L)" if family.startswith("layers") \
+            else "rate: t ~ e^(b l)"
         sizes = sorted(int(x) for x in grp["size"].unique())
         rows.append({"family": family, "method": method, "fit": what,
                      "b [95 % interval]": f"{fit.beta:.2f} [{fit.low:.2f}, {fit.high:.2f}]" if fit.ok else
@@ -684,15 +697,17 @@ SECTIONS = (
      "also its conversion to a conic program); every solver runs single-threaded with the cell's time limit "
      "(120 s, extended tier). `horizons L tried` lists each horizon's outcome. bnb, the fastest MILP of the "
      "minimal-horizon track and direct transcription are the same run's records."),
-    ("scaling", "Scaling families: how solve time grows with the library size and the horizon",
+    ("scaling", "Scaling families: how solve time grows with the library size, the horizon and the layers",
      "Library size: each method at its default options on libraries of the default method (ellipsoid-band): "
      "the nested sub-libraries `first-M` (the first M polytopes of the default library in build order, "
      "certificate kept; `python -m paamp_bench subset`), the default library itself (200 regions grown), and "
      "where built `ellipsoid-band-budget-800-target-100` (`decompose --max-polytopes 800 --coverage-target 1`: "
      "800 regions grown, those that cover no seed point alone dropped) with its first 300. Horizon: one fixed "
      "horizon l per cell (min_horizon = max_horizon = l; "
-     "below the minimal horizon the answer is a proof of infeasibility). Fit: log(t_solve + "
-     f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l (rate), by maximum likelihood "
+     "below the minimal horizon the answer is a proof of infeasibility). Layers: the methods whose one model "
+     "or tree holds L segment layers (bnb-any, the layered MILPs, the graphs of convex sets) at max_horizon = L, "
+     "plans of at most L segments (below the minimal horizon: a proof that there is none). Fit: log(t_solve + "
+     f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l, L (rate), by maximum likelihood "
      "with the timed-out cells right-censored at their limit (a Tobit model; they are neither dropped nor "
      "counted at the limit), and the 95 % percentile interval over 200 bootstrap resamples of the cells "
      "within each system (`paamp_bench/scaling.py`). An answer, a plan or a proof that there is none, counts at its "
@@ -869,7 +884,7 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
 
 # ---- the report ------------------------------------------------------------------------------------
 def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
-    """t_solve against library size (log-log) and fixed horizon (semi-log), one line per method and system
+    """t_solve against library size (log-log), fixed horizon and layers (semi-log), one line per method and system
     group; a timed-out cell is drawn hollow at its limit (a lower bound)."""
     import matplotlib
 
@@ -880,7 +895,7 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     f = family_cells(cells)
     if f.empty:
         return None
-    fams = [fam for fam in ("library size m", "horizon l") if fam in set(f.family)]
+    fams = [fam for fam in ("library size m", "horizon l", "layers L") if fam in set(f.family)]
     fig, axes = plt.subplots(1, len(fams), figsize=(6.2 * len(fams), 4.2), squeeze=False)
     for ax, fam in zip(axes[0], fams):
         g = f[f.family == fam]

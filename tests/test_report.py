@@ -215,9 +215,10 @@ def test_query_set_tables_from_handmade_records(tmp_path):
     assert every["formulations_detail"].empty and every["ii"].empty  # never in the swing-up tables
 
 
-def test_scaling_table_reads_both_families_from_cells():
-    """Cells of the two families, made by hand with t = 2 m (library size) and t = e^(0.5 l) (horizon):
-    the table states exponent 1 and rate 0.5, counts the censored cells, and leaves other cells out."""
+def test_scaling_table_reads_the_families_from_cells():
+    """Cells of the three families, made by hand with t = 2 m (library size), t = e^(0.5 l) (horizon) and
+    t = e^(0.3 L) (layers): the table states exponent 1 and rates 0.5 and 0.3, counts the censored cells, and
+    leaves other cells out."""
     import pandas as pd
 
     from paamp_bench.report import _library_m, table_scaling
@@ -236,6 +237,20 @@ def test_scaling_table_reads_both_families_from_cells():
             rows.append(dict(system=sid, method="hull-highs", library_role="default", variant_label=f"h{L}",
                              variant={"min_horizon": L, "max_horizon": L}, options={"min_horizon": L, "max_horizon": L},
                              status=status, t_eff_ms=t if status != "infeasible" else 3e4, t_solve_ms=t, in_set=False))
+        for L in (3, 6, 9, 12):
+            # the layers family: t = e^(0.3 L); L = 12 is the method's default cell (no option changed)
+            t = math.exp(0.3 * L) - 1.0
+            changed = {"max_horizon": L} if L != 12 else {}
+            rows.append(dict(system=sid, method="layered-min-highs", library_role="default",
+                             variant_label="default" if L == 12 else f"L{L}", variant=changed,
+                             options={"max_horizon": L}, status="solved", t_eff_ms=t, t_solve_ms=t, in_set=False))
+        # not layers cells: another option changed beside L, and a method that sweeps horizons
+        rows.append(dict(system=sid, method="layered-min-highs", library_role="default", variant_label="x",
+                         variant={"max_horizon": 4, "threads": 2}, options={"max_horizon": 4, "threads": 2},
+                         status="solved", t_eff_ms=1e6, t_solve_ms=1e6, in_set=False))
+        rows.append(dict(system=sid, method="bigm-highs", library_role="default", variant_label="L5",
+                         variant={"max_horizon": 5}, options={"max_horizon": 5}, status="solved", t_eff_ms=1e6,
+                         t_solve_ms=1e6, in_set=False))
         rows.append(dict(system=sid, method="bnb", library_role="paper", variant_label="default", variant={},
                          options={}, status="solved", t_eff_ms=1e6, t_solve_ms=1e6, in_set=False))  # not a family cell
     # a system at one size only, and a cell without an answer: both left out
@@ -250,3 +265,7 @@ def test_scaling_table_reads_both_families_from_cells():
     assert m_row["sizes"].startswith("50, 100, ")
     assert l_row["b [95 % interval]"].startswith("0.50") and l_row["censored"] == 1 and l_row["cells"] == 8
     assert l_row["per-step factor"] == f"{math.exp(0.5):.2f}"
+    L_row = table.loc[("layers L", "layered-min-highs")]
+    assert L_row["b [95 % interval]"].startswith("0.30") and L_row["cells"] == 8 and L_row["sizes"] == "3, 6, 9, 12"
+    assert L_row["fit"] == "rate: t ~ e^(b L)" and l_row["fit"] == "rate: t ~ e^(b l)"
+    assert ("layers L", "bigm-highs") not in table.index and ("horizon l", "bigm-highs") not in table.index
