@@ -181,9 +181,20 @@ def table_coverage_layers(facts_by_role: dict[str, dict[int, dict | None]]) -> p
     return pd.DataFrame(rows)
 
 
+def _sts_with(c: pd.DataFrame, allowed: set[str]) -> pd.Series:
+    """sts cells whose options differ from the defaults in `allowed` keys only: the paper's tables read
+    sts as the paper configures it (l_max, the pre-condition), never a cell of a scaling family
+    (max_segments) or any other variant."""
+    within = np.array([isinstance(v, dict) and set(v) <= allowed for v in c.variant], dtype=bool)
+    return (c.method == "sts").to_numpy(dtype=bool) & within
+
+
+PAPER_STS_OPTIONS = {"lmax", "precondition"}
+
+
 def table_ii(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
-    sts = c[(c.method == "sts") & ~c.precondition & ~c.learn & c.lmax.isin([9.0, 300.0])]
+    sts = c[_sts_with(c, PAPER_STS_OPTIONS) & ~c.precondition & c.lmax.isin([9.0, 300.0])]
     rows = []
     for _, r in sts.sort_values(["system", "lmax"]).iterrows():
         p = PAPER_TABLE_II.get((int(r.system), int(r.lmax)), (np.nan, np.nan, np.nan))
@@ -197,7 +208,7 @@ def table_ii(cells: pd.DataFrame) -> pd.DataFrame:
 
 def table_iii(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
-    sts = c[(c.method == "sts") & ~c.precondition & ~c.learn & c.lmax.isin([1.0, 9.0]) & c.system.isin([1, 3, 5])]
+    sts = c[_sts_with(c, PAPER_STS_OPTIONS) & ~c.precondition & c.lmax.isin([1.0, 9.0]) & c.system.isin([1, 3, 5])]
     rows = []
     for _, r in sts.sort_values(["system", "lmax"]).iterrows():
         p = PAPER_TABLE_III.get((int(r.system), int(r.lmax)), (np.nan, np.nan))
@@ -209,7 +220,7 @@ def table_iii(cells: pd.DataFrame) -> pd.DataFrame:
 
 def table_precondition(cells: pd.DataFrame) -> pd.DataFrame:
     c = _default(cells)
-    sts = c[(c.method == "sts") & ~c.learn & c.lmax.isin([9.0, 300.0])]
+    sts = c[_sts_with(c, PAPER_STS_OPTIONS) & c.lmax.isin([9.0, 300.0])]
     rows = []
     for (sid, lmax), grp in sts.groupby(["system", "lmax"]):
         row = {"W #": int(sid), "l_max": int(lmax)}
@@ -353,7 +364,7 @@ def table_sts_learning(cells: pd.DataFrame) -> pd.DataFrame:
     without any, same library, query and l_max: LP-checked candidates k, every LP solved (conflict LPs included),
     t_solve, nogoods learned, walks pruned at extension and complete candidates skipped."""
     c = _default(cells)
-    sts = c[(c.method == "sts") & ~c.precondition]
+    sts = c[_sts_with(c, PAPER_STS_OPTIONS | set(LEARNING_RULES)) & ~c.precondition]
     # astype(bool): on no rows, map gives an object Series, which pandas would take as column labels
     learn = sts.options.map(lambda o: any(bool(o.get(r)) for r in LEARNING_RULES)).astype(bool)
     rules_of = sts.options.map(lambda o: ",".join(r for r in LEARNING_RULES if o.get(r)))
@@ -493,9 +504,12 @@ def _library_m(system_id: int, role: str) -> int | None:
 LIBRARY_SIZE_ROLES = r"^(?:ellipsoid-band-budget-\d+(?:-target-\d+)?-)?first-\d+$|^ellipsoid-band-budget-\d+(?:-target-\d+)?$"
 
 
-# the methods whose one model (or tree) holds L segment layers and answers for plans of at most L
-# segments: their size is the bound L (max_horizon), not a fixed horizon
-LAYER_METHODS = ("bnb-any", "layered-any-highs", "layered-min-highs", "gcs-drake", "gcs-gcsopt", "gcs-gcsopt-milp")
+# the methods that answer for plans of at most L segments, in one model or tree of L segment layers (sts:
+# its walk search, walks of at most L segments): their size is the bound L, not a fixed horizon
+LAYER_METHODS = ("bnb-any", "layered-any-highs", "layered-min-highs", "gcs-drake", "gcs-gcsopt", "gcs-gcsopt-milp",
+                 "sts")
+# the option that holds L where it is not max_horizon: sts's longest walk
+LAYER_OPTION = {"sts": "max_segments"}
 
 
 def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
@@ -504,7 +518,8 @@ def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
     polytope count): the nested sub-libraries first-M of the default library, the default library itself,
     and the larger budgets ellipsoid-band-budget-M with their first-M, for the methods run on a sub-library;
     horizon: a method with min_horizon = max_horizon = l (one fixed horizon), on the default library;
-    layers: a method of `LAYER_METHODS` at max_horizon = L and no other option changed, on the default library."""
+    layers: a method of `LAYER_METHODS` at max_horizon = L (sts: max_segments = L) and no other option changed,
+    on the default library."""
     c = cells[~cells.in_set]
     sub = c.library_role.str.match(LIBRARY_SIZE_ROLES)
     on_sub = set(c[sub].method)
@@ -523,8 +538,9 @@ def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
     l_fam["family"] = "horizon l"
     L_fam = _default(c)
     L_fam = L_fam[L_fam.method.isin(LAYER_METHODS)].copy()
-    only_layers = np.array([set(v) <= {"max_horizon"} for v in L_fam.variant], dtype=bool)
-    L_fam["size"] = L_fam.options.map(lambda o: o.get("max_horizon"))
+    layer_key = [LAYER_OPTION.get(m, "max_horizon") for m in L_fam.method]
+    only_layers = np.array([set(v) <= {k} for v, k in zip(L_fam.variant, layer_key)], dtype=bool)
+    L_fam["size"] = [o.get(k) for o, k in zip(L_fam.options, layer_key)]
     L_fam = L_fam[only_layers]
     L_fam["family"] = "layers L"
     out = pd.concat([m_fam, l_fam, L_fam], ignore_index=True)
@@ -706,7 +722,8 @@ SECTIONS = (
      "horizon l per cell (min_horizon = max_horizon = l; "
      "below the minimal horizon the answer is a proof of infeasibility). Layers: the methods whose one model "
      "or tree holds L segment layers (bnb-any, the layered MILPs, the graphs of convex sets) at max_horizon = L, "
-     "plans of at most L segments (below the minimal horizon: a proof that there is none). Fit: log(t_solve + "
+     "and sts at max_segments = L (walks of at most L segments): plans of at most L segments (below the minimal "
+     "horizon: a proof that there is none, except for sts, whose search ends not_found without a proof, left out). Fit: log(t_solve + "
      f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l, L (rate), by maximum likelihood "
      "with the timed-out cells right-censored at their limit (a Tobit model; they are neither dropped nor "
      "counted at the limit), and the 95 % percentile interval over 200 bootstrap resamples of the cells "

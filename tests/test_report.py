@@ -83,6 +83,34 @@ def test_table_ii_reports_median_and_spread(handmade):
     assert row["t_solve (ms) [IQR]"] == "4.000 [3.000, 5.000]" and row["below paper"] == "yes"
 
 
+def test_paper_tables_read_sts_as_the_paper_configures_it(handmade):
+    """An sts cell of the layers family (max_segments changed) is not the paper's sts: Tables II, III, the
+    pre-condition and the learning tables keep one row per (system, l_max), from the paper's configuration."""
+    import pandas as pd
+
+    from paamp_bench.report import table_iii, table_precondition, table_sts_learning
+
+    cells = cell_table(Results.load(handmade).frame)
+    paper = cells[(cells.method == "sts") & (cells.system == 3)].iloc[0]
+    walks = paper.copy()
+    walks["variant"], walks["variant_label"] = {"max_segments": 6}, "max_segments=6"
+    walks["options"] = dict(paper.options, max_segments=6)
+    walks["t_eff_ms"] = 1e6
+    learned = paper.copy()
+    learned["variant"], learned["variant_label"] = {"separate": True}, "separate=True"
+    learned["options"] = dict(paper.options, separate=True)
+    both = pd.concat([cells, walks.to_frame().T, learned.to_frame().T], ignore_index=True)
+    for col in ("precondition", "learn", "in_set", "solved"):
+        both[col] = both[col].astype(bool)
+    both.loc[both.index[-1], "learn"] = True
+    ii = table_ii(both)
+    assert list(ii["W #"]) == [3, 8] and ii.iloc[0]["t_solve (ms) [IQR]"] == "4.000 [3.000, 5.000]"
+    assert len(table_precondition(both)) == 2
+    assert table_iii(both)["W #"].tolist() == [3]
+    learning = table_sts_learning(both)
+    assert len(learning) == 1 and learning.iloc[0]["rules"] == "separate"
+
+
 def test_write_report_from_records_alone(handmade, tmp_path):
     out = write_report(handmade, tmp_path / "REPORT.md", update_readme=False)
     text = out.read_text()
@@ -244,6 +272,13 @@ def test_scaling_table_reads_the_families_from_cells():
             rows.append(dict(system=sid, method="layered-min-highs", library_role="default",
                              variant_label="default" if L == 12 else f"L{L}", variant=changed,
                              options={"max_horizon": L}, status="solved", t_eff_ms=t, t_solve_ms=t, in_set=False))
+            # sts's L is its longest walk, max_segments: t = e^(0.2 L), its default cell at 12; its
+            # not_found search at L = 3 (no walk admissible, not a proof) is left out
+            t = math.exp(0.2 * L) - 1.0
+            rows.append(dict(system=sid, method="sts", library_role="default",
+                             variant_label="default" if L == 12 else f"s{L}",
+                             variant={"max_segments": L} if L != 12 else {}, options={"max_segments": L, "lmax": 9.0},
+                             status="not_found" if L == 3 else "solved", t_eff_ms=t, t_solve_ms=t, in_set=False))
         # not layers cells: another option changed beside L, and a method that sweeps horizons
         rows.append(dict(system=sid, method="layered-min-highs", library_role="default", variant_label="x",
                          variant={"max_horizon": 4, "threads": 2}, options={"max_horizon": 4, "threads": 2},
@@ -269,3 +304,5 @@ def test_scaling_table_reads_the_families_from_cells():
     assert L_row["b [95 % interval]"].startswith("0.30") and L_row["cells"] == 8 and L_row["sizes"] == "3, 6, 9, 12"
     assert L_row["fit"] == "rate: t ~ e^(b L)" and l_row["fit"] == "rate: t ~ e^(b l)"
     assert ("layers L", "bigm-highs") not in table.index and ("horizon l", "bigm-highs") not in table.index
+    sts_row = table.loc[("layers L", "sts")]
+    assert sts_row["b [95 % interval]"].startswith("0.20") and sts_row["cells"] == 6 and sts_row["sizes"] == "6, 9, 12"
