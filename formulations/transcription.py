@@ -4,8 +4,9 @@ The unknowns are the Bezier parameters omega_1..omega_l of l segments; the const
 are those of the paper's problem on W_d itself, not on polytopes: boundary states,
 continuity (paper eq. (7)), the domain box, and |u(t_k, omega_s)| <= u_max at the same d
 sample times (u smooth, exact Jacobian). SLSQP (scipy) runs from `starts` random initial
-plans (`paamp_bench.direct.attempts`); horizons l = 1, 2, ... up to max_horizon, and the
-first verified plan is the answer (track "first plan": a local solver proves nothing, so
+plans (`paamp_bench.direct.attempts`); horizons l = min_horizon, min_horizon + 1, ... up to
+max_horizon (min_horizon = 1 by default; min = max is one fixed horizon, the horizon scaling
+family), and the first verified plan is the answer (track "first plan": a local solver proves nothing, so
 not finding a plan at some l is not a proof, and the status when no start succeeds up to
 max_horizon is not_found).
 
@@ -23,6 +24,7 @@ import time
 from paamp_bench.direct import attempts
 
 from .base import FIRST_PLAN, Formulation, Option, Problem, Stopwatch, register
+from .milp import MIN_HORIZON, check_horizons, horizons_words
 
 
 @register
@@ -37,7 +39,12 @@ class DirectTranscription(Formulation):
         Option("starts", "int", 30, "random initial plans per horizon", minimum=1),
         Option("seed", "int", 0, "seed of the initial plans", minimum=0),
         Option("max_horizon", "int", 12, "largest horizon l tried (segments)", minimum=1),
+        MIN_HORIZON,
     )
+
+    @classmethod
+    def check_options(cls, opts: dict) -> None:
+        check_horizons(cls.name, opts)
 
     def solver_version(self) -> str:
         import scipy
@@ -51,7 +58,7 @@ class DirectTranscription(Formulation):
         deadline = time.perf_counter() + problem.time_limit
         clock = Stopwatch()
         tried, per_horizon, plan, status = 0, [], None, "not_found"
-        for l in range(1, opts["max_horizon"] + 1):
+        for l in range(opts["min_horizon"], opts["max_horizon"] + 1):
             runs = attempts(system, l, opts["starts"], 1.0, opts["seed"], problem.x0, problem.xf)
             hc, found_at = Stopwatch(), None
             for i, w in enumerate(runs):
@@ -76,7 +83,9 @@ class DirectTranscription(Formulation):
         message = {"solved": f"first plan at l = {len(plan) if plan is not None else 0} (a local solver: shorter "
                              "horizons not proved infeasible)",
                    "timeout": f"time limit {problem.time_limit:g} s reached",
-                   "not_found": f"no start converged to a plan for any l <= {opts['max_horizon']} (not a proof)"}
+                   "not_found": "no start converged to a plan for "
+                                f"{'' if opts['min_horizon'] == opts['max_horizon'] else 'any '}"
+                                f"{horizons_words(opts['min_horizon'], opts['max_horizon'])} (not a proof)"}
         res = self.base_result(problem, status, settings, t_solve_ms=t_solve, t_build_ms=0.0,
                                message=message[status], per_horizon=per_horizon)
         res.settings["search_stats"] = stats

@@ -147,6 +147,27 @@ def test_direct_transcription_plans_on_wd_and_states_its_success_rate(libraries)
     assert back.sequence == [] and np.allclose(back.omegas, r.omegas)
 
 
+def test_direct_at_a_fixed_horizon_tries_that_horizon_only(libraries):
+    """min_horizon = max_horizon = l (the horizon family): direct tries l alone, with the starts the sweep
+    uses at l (seeded by seed, system and l), so it finds the sweep's plan at the sweep's l; at l = 5 its plan
+    has 5 segments and verifies; at l = 2, below the proved minimal horizon 3, no start converges and the
+    answer is not_found, not a proof; min > max is refused."""
+    lib = libraries[8]
+    run = lambda **o: get_method("direct").run(Problem(lib, [0.0, 0.0], [np.pi, 0.0],  # noqa: E731
+                                                       options={"starts": 10, **o}, time_limit=60))
+    sweep = run()
+    assert sweep.status == "solved" and [h["l"] for h in sweep.per_horizon] == list(range(1, sweep.l + 1))
+    fixed = run(min_horizon=sweep.l, max_horizon=sweep.l)
+    assert fixed.status == "solved" and [h["l"] for h in fixed.per_horizon] == [sweep.l]
+    np.testing.assert_allclose(fixed.omegas, sweep.omegas)
+    five = run(min_horizon=5, max_horizon=5)
+    assert five.status == "solved" and five.l == len(five.omegas) == 5 and five.verification["ok"]
+    two = run(min_horizon=2, max_horizon=2)
+    assert two.status == "not_found" and "for l = 2 " in two.message and not two.omegas
+    with pytest.raises(InputError, match="min_horizon"):
+        run(min_horizon=4, max_horizon=3)
+
+
 def test_library_free_verifier_checks_torque_and_box(libraries):
     """A plan with no sequence is checked on W_d: the direct plan passes, the same plan slowed into a
     torque violation or moved out of the domain box fails, and the failure names the reason."""
