@@ -53,8 +53,6 @@ def cell_table(frame: pd.DataFrame) -> pd.DataFrame:
         lambda v: ",".join(f"{k}={v[k]}" for k in sorted(v)) if v else "default")
     cells["lmax"] = cells["options"].map(lambda o: o.get("lmax"))
     cells["precondition"] = cells["options"].map(lambda o: bool(o.get("precondition", False)))
-    # sts with conflict learning is an ablation, not the paper's configuration (its own table)
-    cells["learn"] = cells["options"].map(lambda o: any(bool(o.get(r, False)) for r in LEARNING_RULES))
     cells["track"] = cells["track"].fillna("").astype(str) if "track" in cells else ""
     cells["solved"] = (cells["status"] == "solved").fillna(False).to_numpy(dtype=bool)
     # a query-set cell (cold or warm) answers a query of a committed set: the replanning table's, never

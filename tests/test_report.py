@@ -100,9 +100,8 @@ def test_paper_tables_read_sts_as_the_paper_configures_it(handmade):
     learned["variant"], learned["variant_label"] = {"separate": True}, "separate=True"
     learned["options"] = dict(paper.options, separate=True)
     both = pd.concat([cells, walks.to_frame().T, learned.to_frame().T], ignore_index=True)
-    for col in ("precondition", "learn", "in_set", "solved"):
+    for col in ("precondition", "in_set", "solved"):
         both[col] = both[col].astype(bool)
-    both.loc[both.index[-1], "learn"] = True
     ii = table_ii(both)
     assert list(ii["W #"]) == [3, 8] and ii.iloc[0]["t_solve (ms) [IQR]"] == "4.000 [3.000, 5.000]"
     assert len(table_precondition(both)) == 2
