@@ -37,7 +37,7 @@ from paamp_bench.errors import InputError
 from paamp_bench.lp import new_highs, pass_arrays, quiet_stdout
 
 from .base import Option, Problem, Stopwatch, register
-from .milp import MAX_HORIZON, SUPPORT_ROWS, HorizonOutcome, MilpFormulation
+from .milp import MAX_HORIZON, MIN_HORIZON, SUPPORT_ROWS, HorizonOutcome, MilpFormulation, check_horizons
 
 DEFAULT_COMMAND = "{python} -m formulations.external {model} {solution} {time_limit}"
 FIELDS = ("model", "solution", "time_limit", "python")
@@ -93,7 +93,7 @@ class ExternalMilp(MilpFormulation):
     description = "big-M + mode-graph MILP written as MPS and solved by any command-line solver (default: HiGHS)"
     solver = "external"
     form, graph_aware = "bigm", True
-    options = (MAX_HORIZON, SUPPORT_ROWS,
+    options = (MAX_HORIZON, MIN_HORIZON, SUPPORT_ROWS,
                Option("objective", "str", "feasibility", "the paper's CSP (the only objective offered here)",
                       choices=("feasibility",)),
                Option("command", "str", DEFAULT_COMMAND, "the solver's command line, fields {model} {solution} "
@@ -102,6 +102,7 @@ class ExternalMilp(MilpFormulation):
 
     @classmethod
     def check_options(cls, opts: dict) -> None:
+        check_horizons(cls.name, opts)
         command_arguments(opts["command"], model="m", solution="s", time_limit=1, python="p")
 
     def solver_version(self) -> str:

@@ -185,7 +185,7 @@ def test_library_free_verifier_checks_torque_and_box(libraries):
     assert any("domain box" in f for f in v.failures)
 
 
-@pytest.mark.parametrize("name", ["bigm-graph-highs", "hull-highs", "bnb"])
+@pytest.mark.parametrize("name", ["bigm-graph-highs", "hull-highs", "bnb", "external"])
 def test_a_fixed_horizon_answers_for_that_horizon_only(name):
     """min_horizon = max_horizon = l solves one horizon (the horizon family): loop_needed's only plan has
     4 segments, so l = 3 and l = 5 are proved infeasible and l = 4 finds it; min > max is refused."""
