@@ -372,7 +372,7 @@ def cmd_export(args) -> int:
 def cmd_run_all(args) -> int:
     import time
 
-    from .runner import expand, load_grid, merge_cells, run_grid
+    from .runner import expand, grid_status, load_grid, merge_cells, run_grid, status_text, tier_table
 
     if args.extended and (args.quick or args.grid != "paper"):
         raise InputError("--extended adds grids/extended.json to the main grid: it takes neither --quick nor --grid")
@@ -380,6 +380,9 @@ def cmd_run_all(args) -> int:
     cells = merge_cells(*(expand(load_grid(n), args.systems, args.methods, args.repeats, args.time_limit)
                           for n in names))
     location = _records(args)
+    if args.plan:
+        print(status_text(grid_status(cells, location), location))
+        return 0
     t0 = time.perf_counter()
     counts = run_grid(cells, location, workers=args.workers, scheduler=args.scheduler, fresh=args.fresh)
     print(f"run-all: {counts['ran']} cells run, {counts['skipped']} already in {location} with the current "
@@ -392,7 +395,7 @@ def cmd_run_all(args) -> int:
 
         if location.resolve() == (ROOT / "results" / "records").resolve():
             _write_goal_sets(location)
-        print(f"report written to {write_report(location)}")
+        print(f"report written to {write_report(location, tiers=tier_table(location))}")
     return 0
 
 
@@ -409,9 +412,13 @@ def _write_goal_sets(location: Path) -> None:
 
 def cmd_report(args) -> int:
     from .report import write_report
+    from .runner import tier_table
 
-    path = write_report(_records(args), Path(args.out) if args.out else None,
-                        update_readme=False if args.no_readme else None)
+    location = _records(args)
+    # the tiers' completeness is the runner's to say (the report reads records and what it is given)
+    tiers = tier_table(location) if location.is_dir() else None
+    path = write_report(location, Path(args.out) if args.out else None,
+                        update_readme=False if args.no_readme else None, tiers=tiers)
     print(f"report written to {path}")
     return 0
 
@@ -672,6 +679,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cells run at once, one per core")
     s.add_argument("--scheduler", help="Dask scheduler address (optional dependency paamp-bench[dask])")
     s.add_argument("--no-report", action="store_true", help="do not write the report afterwards")
+    s.add_argument("--plan", action="store_true",
+                   help="run nothing: per method, the cells with a current record, those pending re-measure "
+                        "(code, library or solver changed) and those never measured, with worker-minutes")
 
     s = command("report", "write REPORT.md and plots from the current records (and README's results section)",
                 cmd_report)

@@ -1072,10 +1072,12 @@ def provenance_line(frame: pd.DataFrame) -> str:
             f"{frame['timestamp'].min()} to {frame['timestamp'].max()}; machine: {machines})")
 
 
-def write_report(location: Path, out: Path | None = None, update_readme: bool | None = None) -> Path:
+def write_report(location: Path, out: Path | None = None, update_readme: bool | None = None,
+                 tiers: pd.DataFrame | None = None) -> Path:
     """Write REPORT.md and its plots from the current records at `location`; returns the report's path.
 
     update_readme: rewrite README.md's marked results section (default: only for results/records).
+    tiers: the tiers' completeness (`runner.tier_table`, as the CLI passes it), a section when given.
     """
     location = Path(location)
     frame = Results.load(location).current().frame  # every input check before anything is written
@@ -1158,6 +1160,13 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
                       "for like: the calibration LP (the same small LP, timed in every run) shows the "
                       "machines' ratio for that LP only, and a method's own ratio can differ.",
                       table_machines(frame))
+    if tiers is not None:
+        parts += _section("How complete the tiers are",
+                          "The cells of each tier (`run-all --plan`, `run-all --extended --plan`): `current` have a "
+                          "record of the present code, library and solver and are in this report; `pending` have "
+                          "only older records (re-measured by the next run, not shown here), `new` none. "
+                          "Worker-minutes are the cells' own wall times (`cell_wall_s`), the pending ones' from "
+                          "their last records.", tiers)
     parts += _section("What a status means", "",
                       pd.DataFrame([{"status": k, "meaning": v} for k, v in STATUS_MEANING.items()]))
     atomic_write(out, "\n".join(parts) + "\n")

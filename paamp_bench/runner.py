@@ -253,6 +253,80 @@ class ProvenanceOf:
         return Provenance(code_hash, files, self._library[lib], solver, solver_version, **self.env)
 
 
+# ---- what a grid still needs --------------------------------------------------------------------
+STATUS_COLUMNS = ("method", "cells", "current", "pending", "new", "current worker-min", "pending worker-min (est.)")
+
+
+def grid_status(cells: list[Cell], location: Path) -> "pd.DataFrame":  # noqa: F821
+    """Per method, what `run_grid` would do with these cells now: `current` cells have a record of their
+    present provenance (every query of a replanning cell), so they are skipped; `pending` ones have only
+    records of another provenance (the code, library or solver changed since: re-measured by the next
+    run), `new` ones none. `current worker-min` sums the current cells' cell_wall_s; `pending worker-min
+    (est.)` the cell walls of the pending cells' newest older records, an estimate of the re-measure."""
+    import pandas as pd
+
+    location = Path(location)
+    prov = ProvenanceOf()
+    older: dict[tuple[str, int], list[Path]] = {}
+    for path in location.glob("*-*-r*.json") if location.is_dir() else ():
+        key_part, _, rest = path.name.partition("-")
+        older.setdefault((key_part, int(rest.rsplit("-r", 1)[1][:-5])), []).append(path)
+    rows: dict[str, dict] = {}
+    for cell in cells:
+        p = prov(cell.key)
+        row = rows.setdefault(cell.key.method, dict.fromkeys(STATUS_COLUMNS[1:], 0))
+        row["cells"] += 1
+        files = [location / record_file_name(k, p, cell.repeat) for k in cell.keys]
+        if all(f.is_file() for f in files):
+            row["current"] += 1
+            row["current worker-min"] += (_cell_wall(files[0]) or 0.0) / 60.0
+            continue
+        earlier = sorted(older.get((cell.key.digest[:16], cell.repeat), []), key=lambda f: f.stat().st_mtime)
+        if earlier:
+            row["pending"] += 1
+            row["pending worker-min (est.)"] += (_cell_wall(earlier[-1]) or 0.0) / 60.0
+        else:
+            row["new"] += 1
+    frame = pd.DataFrame([{"method": m, **r} for m, r in sorted(rows.items())], columns=list(STATUS_COLUMNS))
+    return frame.round({"current worker-min": 1, "pending worker-min (est.)": 1})
+
+
+def tier_table(location: Path) -> "pd.DataFrame":  # noqa: F821
+    """Per tier (the main job; the extended tier's cells beyond it), the cells by state (`grid_status`)
+    and the methods with cells that are not current."""
+    import pandas as pd
+
+    main = expand(load_grid("paper"))
+    extended = merge_cells(main, expand(load_grid("extended")))[len(merge_cells(main)):]
+    rows = []
+    for tier, cells in (("main (`run-all`)", main), ("extended (`run-all --extended`, beyond the main job)", extended)):
+        st = grid_status(cells, location)
+        total = st.drop(columns="method").sum()
+        short = st[st.current < st.cells]
+        rows.append({"tier": tier, **{c: total[c].item() for c in st.columns if c != "method"},
+                     "methods not current": ", ".join(f"{r.method} ({r.pending} pending, {r.new} new)"
+                                                      for r in short.itertuples()) or "none"})
+    out = pd.DataFrame(rows).astype({c: int for c in ("cells", "current", "pending", "new")})
+    return out.round({"current worker-min": 1, "pending worker-min (est.)": 1})
+
+
+def status_text(status: "pd.DataFrame", location: Path) -> str:  # noqa: F821
+    """`run-all --plan`'s answer: the per-method table and its totals."""
+    total = status.drop(columns="method").sum()
+    return (status.to_string(index=False) + "\n" + f"{int(total['cells'])} cells: {int(total['current'])} current "
+            f"in {location} ({total['current worker-min']:.1f} worker-min), {int(total['pending'])} pending "
+            f"re-measure (about {total['pending worker-min (est.)']:.1f} worker-min by their last records), "
+            f"{int(total['new'])} never measured; `run-all` without --plan runs the pending and new ones")
+
+
+def _cell_wall(path: Path) -> float | None:
+    """A record file's cell_wall_s (None if unreadable or absent)."""
+    try:
+        return json.loads(path.read_text()).get("cell_wall_s")
+    except (OSError, ValueError):
+        return None
+
+
 # ---- the grid loop --------------------------------------------------------------------------------
 def check_location(location: Path) -> Path:
     """A results folder: it may be new, but its parent must exist (a mistyped path is not created)."""

@@ -122,6 +122,18 @@ def test_write_report_from_records_alone(handmade, tmp_path):
     assert (tmp_path / "plots" / "performance-profile.png").is_file()
     assert (tmp_path / "plots" / "libraries.png").stat().st_size > 10_000  # from the committed facts
     assert "![libraries](plots/libraries.png)" in text
+    assert "How complete the tiers are" not in text  # nobody said
+
+
+def test_report_states_the_tiers_completeness_it_is_given(handmade, tmp_path):
+    from paamp_bench.runner import expand, load_grid, tier_table
+
+    tiers = tier_table(handmade)
+    assert tiers.at[0, "cells"] == len(expand(load_grid("paper"))) and tiers["current"].dtype.kind == "i"
+    assert (tiers["current"] + tiers["new"] + tiers["pending"] == tiers["cells"]).all()
+    assert 0 < tiers.at[0, "current"] < tiers.at[0, "cells"]  # a few handmade records are main-job cells
+    text = write_report(handmade, tmp_path / "REPORT.md", update_readme=False, tiers=tiers).read_text()
+    assert "## How complete the tiers are" in text and "| main (`run-all`)" in text
 
 
 def test_libraries_plot_reads_the_last_horizon_bnb_proved_infeasible():

@@ -18,7 +18,7 @@ from formulations.base import Formulation
 from paamp_bench.cli import main
 from paamp_bench.records import Record, Results, read_records
 from paamp_bench.regress import compare
-from paamp_bench.runner import expand, load_grid, run_grid
+from paamp_bench.runner import expand, grid_status, load_grid, run_grid
 
 TINY = {"repeats": {"*": 2}, "time_limit": {"*": 30},
         "cells": [{"method": "sts", "systems": [3, 8], "options": {"lmax": 9}},
@@ -90,6 +90,40 @@ def test_a_replaced_library_reruns_its_cells_only(tiny_run, tmp_path, monkeypatc
     for r in read_records(work):
         shas.setdefault(r.key.system, set()).add(r.provenance.library_sha256)
     assert len(shas[3]) == 2 and len(shas[8]) == 1
+
+
+def test_grid_status_says_what_the_next_run_would_do(tiny_run, tmp_path, monkeypatch):
+    """`run-all --plan`: current cells are skipped, a replaced library makes its cells pending (with the
+    old records' walls as the estimate), a changed key makes a cell new; and run_grid agrees."""
+    libs = tmp_path / "libraries"
+    shutil.copytree(library_module.LIBRARY_DIR, libs)
+    monkeypatch.setattr(library_module, "LIBRARY_DIR", libs)
+    work = tmp_path / "records"
+    shutil.copytree(tiny_run, work)
+    cells = expand(TINY) + expand({**TINY, "cells": TINY["cells"][1:]}, time_limit=29.0)
+    walls = {r.key.method: r.cell_wall_s for r in read_records(work)}
+    st = grid_status(cells, work).set_index("method")
+    assert st.loc["sts", ["cells", "current", "pending", "new"]].tolist() == [4, 4, 0, 0]
+    assert st.loc["bnb", ["cells", "current", "pending", "new"]].tolist() == [4, 2, 0, 2]
+    assert st.loc["bnb", "current worker-min"] > 0
+    shutil.copy(libs / "system-3-certified-band.npz", libs / "system-3.npz")  # same path, other content
+    st = grid_status(cells, work).set_index("method")
+    assert st.loc["sts", ["current", "pending", "new"]].tolist() == [2, 2, 0]  # system 8 stays current
+    assert st.loc["bnb", ["current", "pending", "new"]].tolist() == [0, 2, 2]
+    assert st.loc["bnb", "pending worker-min (est.)"] == pytest.approx(2 * walls["bnb"] / 60, abs=0.1)
+    counts = run_grid(cells[:6], work, workers=1, progress=False)
+    assert counts["ran"] == 4 and counts["skipped"] == 2
+    assert grid_status(cells[:6], work)[["current", "pending", "new"]].sum().tolist() == [6, 0, 0]
+
+
+def test_run_all_plan_runs_nothing(tiny_run, tmp_path, capsys):
+    grid = tmp_path / "tiny.json"
+    grid.write_text(json.dumps({**TINY, "cells": TINY["cells"] + [{"method": "sts", "systems": [4]}]}))
+    before = records_in(tiny_run)
+    assert main(["run-all", "--grid", str(grid), "--results", str(tiny_run), "--plan"]) == 0
+    out = capsys.readouterr().out
+    assert "8 cells: 6 current" in out and "2 never measured" in out
+    assert records_in(tiny_run) == before
 
 
 def _code_copy(tmp_path, monkeypatch) -> Path:
