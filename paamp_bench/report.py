@@ -911,16 +911,21 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     if f.empty:
         return None
     fams = [fam for fam in ("library size m", "horizon l", "layers L") if fam in set(f.family)]
-    fig, axes = plt.subplots(1, len(fams), figsize=(6.2 * len(fams), 4.2), squeeze=False)
+    # one colour per method in every panel (20 distinct ones), a dashed line for the first-plan track
+    methods = sorted(set(f.method))
+    palette = plt.get_cmap("tab20")
+    colour = {m: palette(i % 20) for i, m in enumerate(methods)}
+    dashed = set(f.loc[f.track == "first plan", "method"]) if "track" in f else set()
+    fig, axes = plt.subplots(1, len(fams), figsize=(6.2 * len(fams), 4.6), squeeze=False)
     for ax, fam in zip(axes[0], fams):
         g = f[f.family == fam]
-        for i, (method, gm) in enumerate(g.groupby("method")):
-            color = f"C{i}"
+        for method, gm in g.groupby("method"):
+            color = colour[method]
             # the default library's size differs a little per system: the line joins the medians of each
             # family member (the k-th size of every system), drawn at its median size
             member = gm.groupby("system")["size"].rank(method="dense")
             med = gm.groupby(member).agg(size=("size", "median"), t=("t_family_ms", "median"))
-            ax.plot(med["size"], med["t"], "-", color=color, label=method, lw=1.5)
+            ax.plot(med["size"], med["t"], "--" if method in dashed else "-", color=color, label=method, lw=1.5)
             done, cut = gm[~gm.censored], gm[gm.censored]
             ax.scatter(done["size"], done.t_family_ms, color=color, s=12, alpha=0.6)
             ax.scatter(cut["size"], cut.t_family_ms, facecolors="none", edgecolors=color, s=30, marker="^")
@@ -935,8 +940,14 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
         ax.set_ylabel("t_solve (ms, log)")
         ax.set_title(f"{fam}: points are cells, lines medians; hollow = time limit", fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
-    return _save(fig, out_dir / "scaling.png")
+    lines = [plt.Line2D([], [], color=colour[m], ls="--" if m in dashed else "-", lw=1.5) for m in methods]
+    fig.legend(lines, methods, loc="lower center", ncol=min(len(methods), 7), fontsize=7, frameon=False,
+               title="dashed: first-plan track", title_fontsize=7)
+    fig.tight_layout(rect=(0, 0.04 + 0.035 * -(-len(methods) // 7), 1, 1))  # room for the legend below
+    path = out_dir / "scaling.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
 
 
 # the libraries a decomposition method builds (not the scaling family's subsets and larger budgets)
