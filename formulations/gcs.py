@@ -31,7 +31,9 @@ Each method sweeps L = 1, 2, ... up to max_horizon, as the MILPs do:
 t_build is the graph's construction (for gcsopt also its conversion to a conic program, its
 "compile"); t_solve the peers' solve calls (for Drake relaxation, sampling and restrictions;
 for gcsopt the cvxpy problem assembly and the solver), summed over the horizons tried; the
-time limit is a budget for t_solve, passed to the solver as its own time limit.
+time limit is a budget for t_solve, passed to the solver as its own time limit (a solve stopped
+by it is a timeout; gcsopt's rounding restrictions share what the relaxation left, as Drake's
+rounding stops sampling paths when it is spent).
 Install the peers with `pip install 'paamp-bench[peers]'`; without them the methods are
 listed but every run is an error record that says what is missing.
 """
@@ -40,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from abc import abstractmethod
 from dataclasses import dataclass
 
@@ -52,6 +55,7 @@ from .base import FIRST_PLAN, MINIMAL_HORIZON, Formulation, Option, Problem, Sto
 MAX_LAYERS = Option("max_horizon", "int", 12, "largest horizon L swept (layers of the graph)", minimum=1)
 PATHS = Option("paths", "int", 10, "rounding: paths sampled from the relaxed flows per horizon", minimum=1)
 SEED = Option("seed", "int", 0, "rounding: seed of the path sampler", minimum=0)
+USER_LIMIT = "the solver stopped at its time limit (cvxpy status user_limit)"
 PEERS_HINT = "install the peers: pip install 'paamp-bench[peers]'"
 
 
@@ -348,6 +352,15 @@ class GcsoptSweep(GcsSweep):
         except cp.error.SolverError as exc:
             late = clock.ms >= 0.95 * remaining * 1e3
             return HorizonAnswer("timeout" if late else "error", clock.ms, t_build, message=str(exc)[:200])
+        except ValueError:
+            # gcsopt 0.1.5 reads the values back even when the solver stopped at its time limit (cvxpy
+            # status user_limit, set before the values), and the stopped iterate's arrays do not join
+            # (reproduced on system 2's first-25 library with a 12 s budget): a stop, not a fault
+            if str(getattr(conic, "status", "")) != "user_limit":
+                raise
+            return HorizonAnswer("timeout", clock.ms, t_build, message=USER_LIMIT)
+        if str(conic.status) == "user_limit":  # stopped: its values are an unfinished iterate, not read back
+            return HorizonAnswer("timeout", clock.ms, t_build, message=USER_LIMIT)
         graph._set_solution(conic)  # gcsopt's own step of solve_shortest_path, split here to time the compile apart
         solver_ms = 1e3 * float(getattr(graph.solver_stats, "solve_time", None) or 0.0) or None
         status = str(graph.status)
@@ -359,8 +372,11 @@ class GcsoptSweep(GcsSweep):
                                  message=f"cvxpy status {status}")
         bound = math.ceil(float(graph.value) - 1e-6)
         if self.relaxation:
-            self._round(graph, source, target, opts)
+            self._round(graph, source, target, opts, deadline=clock.start + remaining)
         t_solve = clock.ms
+        if self.relaxation and str(graph.status) == "timeout":
+            return HorizonAnswer("timeout", t_solve, t_build, lower_bound=bound, solver_ms=solver_ms,
+                                 message="rounding: the budget ran out before a sampled path's restriction was solved")
         chosen = [(s, i) for (s, i), v in vertex.items() if _is_one(v.binary_variable.value)]
         fractional = any(not (_is_one(v.binary_variable.value) or _is_zero(v.binary_variable.value))
                          for v in vertex.values())
@@ -373,11 +389,13 @@ class GcsoptSweep(GcsSweep):
         return HorizonAnswer("solved", t_solve, t_build, sequence, omegas, lower_bound=bound, solver_ms=solver_ms)
 
 
-    def _round(self, graph, source, target, opts: dict) -> None:
+    def _round(self, graph, source, target, opts: dict, deadline: float) -> None:
         """gcsopt's randomised depth-first rounding (`single_dfs` on the relaxed flows, numpy's global generator
         seeded here and restored after), each distinct path's convex restriction solved by Clarabel; the
         cheapest is solved last, so that the graph holds its values. gcsopt's own `randomized_dfs` does the
-        same but lets cvxpy pick the restriction's solver (MOSEK when installed, which needs a licence)."""
+        same but lets cvxpy pick the restriction's solver (MOSEK when installed, which needs a licence).
+        The restrictions share what is left of the horizon's budget (`deadline`, perf_counter seconds), each
+        with the rest as Clarabel's time limit; with none solved by then the graph's status is "timeout"."""
         from gcsopt.graph_problems.rounding.shortest_path import single_dfs
 
         state = np.random.get_state()
@@ -392,16 +410,20 @@ class GcsoptSweep(GcsSweep):
                     break
         finally:
             np.random.set_state(state)
-        best, best_value = None, np.inf
+        best, best_value, late = None, np.inf, False
         for path in paths:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                late = True
+                break
             edges = [graph.get_edge(u.name, v.name) for u, v in zip(path[:-1], path[1:])]
-            graph.solve_convex_restriction(path, edges, solver=self.conic_solver, max_threads=1)
+            graph.solve_convex_restriction(path, edges, solver=self.conic_solver, max_threads=1, time_limit=left)
             if graph.value is not None and str(graph.status) == "optimal" and graph.value < best_value - 1e-9:
                 best, best_value = (path, edges), graph.value
-        if best is not None:
+        if best is not None:  # solved once more, beyond the budget if need be: its values are the plan's
             graph.solve_convex_restriction(*best, solver=self.conic_solver, max_threads=1)
         else:
-            graph.status = "unrounded"
+            graph.status = "timeout" if late or time.perf_counter() >= deadline else "unrounded"
 
 
 def _is_one(value) -> bool:

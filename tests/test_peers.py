@@ -75,3 +75,53 @@ def test_peers_agree_with_bnb_on_a_committed_library(name):
     assert r.l == bnb.l  # the rounded path happens to be minimal here; the MILP must be
     assert r.settings["search_stats"]["lower_bound"] <= bnb.l
     assert r.model_size["vertices"] > 2 and r.model_size["edges"] > 0
+
+
+def _stopped_solve(raises: bool):
+    """gcsopt's conic solve as it ends when Clarabel stops at its time limit: cvxpy's status user_limit is set
+    first, then (in gcsopt 0.1.5) the read-back of the stopped iterate may raise."""
+    def solve_shortest_path(self, *args, **kwargs):
+        self.status = "user_limit"
+        if raises:
+            raise ValueError("all the input arrays must have same number of dimensions")
+    return solve_shortest_path
+
+
+@pytest.mark.parametrize("raises", [True, False])
+def test_a_gcsopt_solve_stopped_at_its_time_limit_is_a_timeout_not_an_error(raises, monkeypatch):
+    pytest.importorskip("gcsopt")
+    from gcsopt.graphs import GraphOfConicSets
+
+    monkeypatch.setattr(GraphOfConicSets, "solve_shortest_path", _stopped_solve(raises))
+    r = get_method("gcs-gcsopt").run(problem(handbuilt.loop_needed, options={"max_horizon": 6}))
+    assert r.status == "timeout" and "user_limit" in r.message, r.message
+    assert r.per_horizon[-1]["status"] == "timeout" and not r.sequence
+
+
+def test_a_gcsopt_value_error_that_is_not_a_stop_stays_an_error(monkeypatch):
+    pytest.importorskip("gcsopt")
+    from gcsopt.graphs import GraphOfConicSets
+
+    def broken(self, *args, **kwargs):
+        self.status = "optimal"
+        raise ValueError("a genuine fault")
+
+    monkeypatch.setattr(GraphOfConicSets, "solve_shortest_path", broken)
+    r = get_method("gcs-gcsopt").run(problem(handbuilt.loop_needed, options={"max_horizon": 6}))
+    assert r.status == "error" and "a genuine fault" in r.message, r.message
+
+
+def test_gcsopt_rounding_stops_at_the_budget(monkeypatch):
+    """With the horizon's budget spent before the first restriction, the rounding solves none, and the horizon
+    where the relaxation is feasible (L = 4 on loop_needed) ends the sweep as a timeout with its lower bound."""
+    pytest.importorskip("gcsopt")
+    from formulations.gcs import GcsoptRelaxation
+
+    spent = GcsoptRelaxation._round
+    monkeypatch.setattr(GcsoptRelaxation, "_round",
+                        lambda self, graph, source, target, opts, deadline: spent(self, graph, source, target,
+                                                                                  opts, deadline=0.0))
+    r = get_method("gcs-gcsopt").run(problem(handbuilt.loop_needed, options={"max_horizon": 6}))
+    assert r.status == "timeout" and "rounding" in r.message, r.message
+    assert [h["status"] for h in r.per_horizon] == ["infeasible"] * 3 + ["timeout"]
+    assert r.per_horizon[-1]["lower_bound"] == 4
