@@ -899,8 +899,10 @@ def plot_performance_profile(cells: pd.DataFrame, out_dir: Path) -> Path | None:
 
 # ---- the report ------------------------------------------------------------------------------------
 def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
-    """t_solve against library size (log-log), fixed horizon and layers (semi-log), one line per method and system
-    group; a timed-out cell is drawn hollow at its limit (a lower bound)."""
+    """t_solve against library size (log-log), fixed horizon and layers (semi-log): a row of panels per track
+    (no panel mixes the tracks), points per cell, a line through each method's medians; a timed-out cell is
+    drawn hollow at its limit (a lower bound). Times are drawn as t_solve + SHIFT_MS, the quantity the growth
+    fits take, so that an answer in 0 ms (no start-to-goal walk: nothing to solve) stays on the log axis."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -911,43 +913,54 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     if f.empty:
         return None
     fams = [fam for fam in ("library size m", "horizon l", "layers L") if fam in set(f.family)]
-    # one colour per method in every panel (20 distinct ones), a dashed line for the first-plan track
+    tracks = [t for t in ("minimal horizon", "first plan") if t in set(f.track)]
     methods = sorted(set(f.method))
     palette = plt.get_cmap("tab20")
-    colour = {m: palette(i % 20) for i, m in enumerate(methods)}
-    dashed = set(f.loc[f.track == "first plan", "method"]) if "track" in f else set()
-    fig, axes = plt.subplots(1, len(fams), figsize=(6.2 * len(fams), 4.6), squeeze=False)
-    for ax, fam in zip(axes[0], fams):
-        g = f[f.family == fam]
-        for method, gm in g.groupby("method"):
-            color = colour[method]
-            # the default library's size differs a little per system: the line joins the medians of each
-            # family member (the k-th size of every system), drawn at its median size
-            member = gm.groupby("system")["size"].rank(method="dense")
-            med = gm.groupby(member).agg(size=("size", "median"), t=("t_family_ms", "median"))
-            ax.plot(med["size"], med["t"], "--" if method in dashed else "-", color=color, label=method, lw=1.5)
-            done, cut = gm[~gm.censored], gm[gm.censored]
-            ax.scatter(done["size"], done.t_family_ms, color=color, s=12, alpha=0.6)
-            ax.scatter(cut["size"], cut.t_family_ms, facecolors="none", edgecolors=color, s=30, marker="^")
-        ax.set_yscale("log")
-        if fam.startswith("library"):
-            ax.set_xscale("log")
-            # plain numbers at the family's sizes: the default log labels (3 x 10^1, ...) overlap
-            ax.set_xticks([t for t in (25, 50, 100, 200, 400, 800) if g["size"].min() <= t <= g["size"].max()])
-            ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.set_xlabel(fam + (" (log)" if fam.startswith("library") else ""))
-        ax.set_ylabel("t_solve (ms, log)")
-        ax.set_title(f"{fam}: points are cells, lines medians; hollow = time limit", fontsize=9)
-        ax.grid(True, which="both", alpha=0.3)
-    lines = [plt.Line2D([], [], color=colour[m], ls="--" if m in dashed else "-", lw=1.5) for m in methods]
+    colour = {m: palette(i % 20) for i, m in enumerate(methods)}  # one colour per method in every panel
+    fig, axes = plt.subplots(len(tracks), len(fams), figsize=(6.2 * len(fams), 3.9 * len(tracks)), squeeze=False)
+    for row, track in zip(axes, tracks):
+        for ax, fam in zip(row, fams):
+            g = f[(f.family == fam) & (f.track == track)]
+            _scaling_panel(ax, g, fam, colour, matplotlib.ticker)
+            ax.set_title(f"{track}: {fam}", fontsize=9)
+    for ax in axes[-1]:
+        ax.set_xlabel(ax.get_xlabel() or "")
+    lines = [plt.Line2D([], [], color=colour[m], lw=1.5) for m in methods]
     fig.legend(lines, methods, loc="lower center", ncol=min(len(methods), 7), fontsize=7, frameon=False,
-               title="dashed: first-plan track", title_fontsize=7)
-    fig.tight_layout(rect=(0, 0.04 + 0.035 * -(-len(methods) // 7), 1, 1))  # room for the legend below
+               title=f"points are cells, lines medians, hollow = time limit; t_solve + {SHIFT_MS:g} ms as fitted",
+               title_fontsize=7)
+    fig.tight_layout(rect=(0, 0.02 + 0.03 * -(-len(methods) // 7), 1, 1))  # room for the legend below
     path = out_dir / "scaling.png"
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def _scaling_panel(ax, g: pd.DataFrame, fam: str, colour: dict, ticker) -> None:
+    """One family of one track: each method's cells and the line through its medians."""
+    for method, gm in g.groupby("method"):
+        color = colour[method]
+        t = gm.t_family_ms + SHIFT_MS
+        # the default library's size differs a little per system: the line joins the medians of each family
+        # member (the k-th size of every system), drawn at its median size
+        member = gm.groupby("system")["size"].rank(method="dense")
+        med = pd.DataFrame({"size": gm["size"], "t": t}).groupby(member).median()
+        ax.plot(med["size"], med["t"], "-", color=color, lw=1.5)
+        ax.scatter(gm["size"][~gm.censored], t[~gm.censored], color=color, s=12, alpha=0.6)
+        ax.scatter(gm["size"][gm.censored], t[gm.censored], facecolors="none", edgecolors=color, s=30, marker="^")
+    ax.set_yscale("log")
+    if fam.startswith("library") and len(g):
+        ax.set_xscale("log")
+        # plain numbers at the family's sizes: the default log labels (3 x 10^1, ...) overlap
+        ax.set_xticks([t for t in (25, 50, 100, 200, 400, 800) if g["size"].min() <= t <= g["size"].max()])
+        ax.xaxis.set_major_formatter(ticker.ScalarFormatter())
+        ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+    ax.set_xlabel(fam + (" (log)" if fam.startswith("library") else ""))
+    ax.set_ylabel(f"t_solve + {SHIFT_MS:g} ms (log)")
+    ax.grid(True, which="both", alpha=0.3)
+    if g.empty:
+        ax.text(0.5, 0.5, "no method of this track in this family", ha="center", va="center",
+                transform=ax.transAxes, fontsize=8)
 
 
 # the libraries a decomposition method builds (not the scaling family's subsets and larger budgets)
