@@ -287,8 +287,8 @@ def grid_status(cells: list[Cell], location: Path) -> "pd.DataFrame":  # noqa: F
             row["pending worker-min (est.)"] += (_cell_wall(earlier[-1]) or 0.0) / 60.0
         else:
             row["new"] += 1
-    frame = pd.DataFrame([{"method": m, **r} for m, r in sorted(rows.items())], columns=list(STATUS_COLUMNS))
-    return frame.round({"current worker-min": 1, "pending worker-min (est.)": 1})
+    # unrounded: the tier totals sum these; the tables round what they show
+    return pd.DataFrame([{"method": m, **r} for m, r in sorted(rows.items())], columns=list(STATUS_COLUMNS))
 
 
 def tier_table(location: Path) -> "pd.DataFrame":  # noqa: F821
@@ -313,7 +313,8 @@ def tier_table(location: Path) -> "pd.DataFrame":  # noqa: F821
 def status_text(status: "pd.DataFrame", location: Path) -> str:  # noqa: F821
     """`run-all --plan`'s answer: the per-method table and its totals."""
     total = status.drop(columns="method").sum()
-    return (status.to_string(index=False) + "\n" + f"{int(total['cells'])} cells: {int(total['current'])} current "
+    shown = status.round({"current worker-min": 1, "pending worker-min (est.)": 1})
+    return (shown.to_string(index=False) + "\n" + f"{int(total['cells'])} cells: {int(total['current'])} current "
             f"in {location} ({total['current worker-min']:.1f} worker-min), {int(total['pending'])} pending "
             f"re-measure (about {total['pending worker-min (est.)']:.1f} worker-min by their last records), "
             f"{int(total['new'])} never measured; `run-all` without --plan runs the pending and new ones")

@@ -101,16 +101,16 @@ def test_grid_status_says_what_the_next_run_would_do(tiny_run, tmp_path, monkeyp
     work = tmp_path / "records"
     shutil.copytree(tiny_run, work)
     cells = expand(TINY) + expand({**TINY, "cells": TINY["cells"][1:]}, time_limit=29.0)
-    walls = {r.key.method: r.cell_wall_s for r in read_records(work)}
+    bnb_walls = sum(r.cell_wall_s for r in read_records(work) if r.key.method == "bnb")  # its 2 records
     st = grid_status(cells, work).set_index("method")
     assert st.loc["sts", ["cells", "current", "pending", "new"]].tolist() == [4, 4, 0, 0]
     assert st.loc["bnb", ["cells", "current", "pending", "new"]].tolist() == [4, 2, 0, 2]
-    assert st.loc["bnb", "current worker-min"] > 0
+    assert bnb_walls > 0 and st.loc["bnb", "current worker-min"] == pytest.approx(bnb_walls / 60)
     shutil.copy(libs / "system-3-certified-band.npz", libs / "system-3.npz")  # same path, other content
     st = grid_status(cells, work).set_index("method")
     assert st.loc["sts", ["current", "pending", "new"]].tolist() == [2, 2, 0]  # system 8 stays current
     assert st.loc["bnb", ["current", "pending", "new"]].tolist() == [0, 2, 2]
-    assert st.loc["bnb", "pending worker-min (est.)"] == pytest.approx(2 * walls["bnb"] / 60, abs=0.1)
+    assert st.loc["bnb", "pending worker-min (est.)"] == pytest.approx(bnb_walls / 60)
     counts = run_grid(cells[:6], work, workers=1, progress=False)
     assert counts["ran"] == 4 and counts["skipped"] == 2
     assert grid_status(cells[:6], work)[["current", "pending", "new"]].sum().tolist() == [6, 0, 0]
