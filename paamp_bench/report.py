@@ -923,8 +923,6 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
             g = f[(f.family == fam) & (f.track == track)]
             _scaling_panel(ax, g, fam, colour, matplotlib.ticker)
             ax.set_title(f"{track}: {fam}", fontsize=9)
-    for ax in axes[-1]:
-        ax.set_xlabel(ax.get_xlabel() or "")
     lines = [plt.Line2D([], [], color=colour[m], lw=1.5) for m in methods]
     fig.legend(lines, methods, loc="lower center", ncol=min(len(methods), 7), fontsize=7, frameon=False,
                title=f"points are cells, lines medians, hollow = time limit; t_solve + {SHIFT_MS:g} ms as fitted",
