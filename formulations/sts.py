@@ -3,7 +3,9 @@
 G_full = G + v_x0 + v_xf (boundary pruning: v_x0 -> j iff x0 in X_0(S_j),
 j -> v_xf iff xf in X_f(S_j)); candidates are k-shortest walks under the
 volume-heuristic costs l(i, j) (Sec. V-C); each candidate is checked by the LP
-of eq. (7) with pi fixed; the first admissible one is returned with its omegas.
+of eq. (7) with pi fixed (in junction coordinates, `builder.SequenceLP`: the
+linking rows eliminated, solved through its dual); the first admissible one is
+returned with its omegas.
 
 Timing follows the paper: t_init covers G_full (boundary edges, costs, the
 walk generator with its cost-to-go); t_solve covers the loop of candidate pops
@@ -73,7 +75,7 @@ class SequenceThenSolve(ConflictLearning, Formulation):
 
     def __init__(self) -> None:
         super().__init__()
-        self._lps: dict = {}  # (library sha256, presolve) -> the reused SequenceLP
+        self._lps: dict = {}  # (library sha256, presolve, form) -> the reused SequenceLP
 
     @classmethod
     def check_options(cls, opts: dict) -> None:
@@ -90,9 +92,11 @@ class SequenceThenSolve(ConflictLearning, Formulation):
         builder = self.compiled(problem.library)
         # one reused Highs object per (library, presolve setting): created once, like the compile
         lps = self._lps
-        key = (problem.library.sha256, opts["presolve"])
+        # separate reads each infeasible candidate's Farkas ray in the full model's row order
+        form = "full" if opts["separate"] else "junction"
+        key = (problem.library.sha256, opts["presolve"], form)
         if key not in lps or lps[key].builder is not builder:
-            lps[key] = SequenceLP(builder, opts["presolve"])
+            lps[key] = SequenceLP(builder, opts["presolve"], form)
         lp = lps[key]
         lp_count0 = lp.count
         polygons = self.polygon_bank(graph) if opts["separate"] else None  # the graph's, stacked once

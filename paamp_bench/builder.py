@@ -91,8 +91,45 @@ class ModelArrays:
                 "binaries": int(self.integrality.sum()), "nonzeros": int(self.A.nnz)}
 
 
+@dataclass
+class JunctionArrays:
+    """A fixed-sequence LP in junction coordinates (`FormulationBuilder.junction_lp`): G zeta <= r.
+
+    G is kept as its raw CSR arrays (indptr, indices, data), which is what HiGHS takes; `G` builds the
+    scipy matrix for whoever wants one.
+    """
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    data: np.ndarray
+    r: np.ndarray
+    l: int
+    nx: int  # junction-state unknowns (2 per free junction)
+    nz: int  # interior parameters per segment
+    x0: np.ndarray
+    xf: np.ndarray | None
+    K_inv: np.ndarray
+
+    @property
+    def ncol(self) -> int:
+        return self.nx + self.nz * self.l
+
+    @property
+    def G(self) -> sp.csr_matrix:
+        return sp.csr_matrix((self.data, self.indices, self.indptr), shape=(len(self.r), self.ncol))
+
+    def omegas(self, zeta: np.ndarray) -> np.ndarray:
+        """(l, n): omega_s = K^-1 [x_{s-1}; x_s; z_s] with x_0 = x0 and x_l = xf (or zeta's last state)."""
+        l, nx = self.l, self.nx
+        states = np.concatenate([self.x0, zeta[:nx]] + ([] if self.xf is None else [self.xf])).reshape(l + 1, 2)
+        local = np.hstack([states[:-1], states[1:], zeta[nx:].reshape(l, self.nz)])
+        return local @ self.K_inv.T
+
+
 class FormulationBuilder:
     """Precomputes per-library blocks so that each model is a few numpy concatenations."""
+
+    FEASIBILITY_TOL = 1e-7  # HiGHS's default primal feasibility tolerance, for LPs decided without it
 
     def __init__(self, library: PolytopeLibrary):
         self.library = library
@@ -237,6 +274,93 @@ class FormulationBuilder:
         return ModelArrays(np.zeros(l * n), A, row_lo, row_hi, np.tile(lo, l), np.tile(hi, l),
                            np.zeros(l * n, dtype=np.int8), np.arange(l * n).reshape(l, n), form="sequence",
                            info={"sequence": seq.tolist()})
+
+    # ---- fixed sequence in junction coordinates --------------------------------------------------
+    @cached_property
+    def junction_map(self) -> np.ndarray:
+        """K^-1, where K = [H(0); H(T); E] and E picks omega_2 .. omega_{n-3}: omega = K^-1 [x_a; x_b; z].
+
+        A segment is fixed by its start state x_a, its end state x_b and n - 4 interior
+        parameters z; K is a permutation of a triangular matrix with unit and T/(n-1) entries,
+        so K^-1 is exact up to one rounding per entry.
+        """
+        n = self.n
+        if n < 4:
+            raise InputError(f"junction coordinates need n >= 4 parameters per segment, got n = {n}")
+        E = np.eye(n)[2:n - 2]
+        return np.linalg.inv(np.vstack([self.H0, self.HT, E]))
+
+    @cached_property
+    def _junction_blocks(self) -> list[dict]:
+        """Per polytope, its rows in junction coordinates B = A K^-1 (rows, n) and b, cut four ways.
+
+        Columns of B: start state (0:2), end state (2:4), interior (4:n). A segment first in the
+        sequence has a fixed start, one last (with xf) a fixed end, so each position keeps its own
+        columns: case 0 middle, 1 first, 2 last, 3 only. Each case stores its entries row-major and,
+        per entry, the local column, whether it is a state column (shifted by 2 (s - 1)) or an
+        interior one (shifted by nx + nz s). A polytope not inside the domain box (its bounding box,
+        by 2 n LPs, leaves it) also gets the box rows lo <= omega <= hi, which the full form holds
+        as column bounds.
+        """
+        n, nz = self.n, self.n - 4
+        K_inv = self.junction_map
+        lo_box, hi_box = self._box
+        # per case: which columns of B it keeps, and their local unknowns (start 0:2, end 2:4 before the
+        # shift; interiors 0:nz before theirs)
+        keep_cols = [np.arange(n), np.arange(2, n), np.r_[0:2, 4:n], np.arange(4, n)]
+        local = [np.r_[0:4, 0:nz], np.r_[2:4, 0:nz], np.r_[0:2, 0:nz], np.r_[0:nz]]
+        out = []
+        for Ai, bi in self.library.polytopes():
+            lo, hi = PolytopeLP(Ai, bi).ranges(np.eye(n))
+            if np.any(lo < lo_box - 1e-9) or np.any(hi > hi_box + 1e-9):
+                Ai = np.vstack([Ai, np.eye(n), -np.eye(n)])
+                bi = np.concatenate([bi, hi_box, -lo_box])
+            B = np.asarray(Ai @ K_inv, dtype=float)
+            rows = len(bi)
+            cases = []
+            for keep, loc in zip(keep_cols, local):
+                interior = (np.arange(len(keep)) >= len(keep) - nz).astype(np.int32)
+                cases.append((B[:, keep].ravel(), np.tile(loc.astype(np.int32), rows),
+                              np.tile(1 - interior, rows), np.tile(interior, rows), len(keep)))
+            out.append({"b": np.asarray(bi, dtype=float), "start": B[:, 0:2], "end": B[:, 2:4], "cases": cases})
+        return out
+
+    def junction_lp(self, sequence, x0, xf) -> "JunctionArrays":
+        """The LP of a fixed sequence (eq. (7) with pi fixed) with the linking rows eliminated.
+
+        Unknowns: the junction states x_1 .. x_{l-1} (and x_l when xf is None) and each segment's
+        interior parameters z_s; segment s is omega_s = K^-1 [x_{s-1}; x_s; z_s] with x_0 = x0 and
+        x_l = xf, so the boundary and continuity rows of `sequence_lp` hold by construction and only
+        the polytope rows remain: G zeta <= r. Feasible iff `sequence_lp` is (same polytopes, same box).
+        """
+        seq = np.asarray(sequence, dtype=int)
+        l = len(seq)
+        if l == 0:
+            raise InputError("a sequence needs at least one polytope")
+        nz = self.n - 4
+        free_end = xf is None
+        nx = 2 * (l - 1 + free_end)
+        blocks = [self._junction_blocks[i] for i in seq]
+        case = np.zeros(l, dtype=int)
+        case[0] = 1
+        if not free_end:
+            case[-1] += 2
+        parts = [bk["cases"][c] for bk, c in zip(blocks, case)]
+        sizes = [len(p[0]) for p in parts]
+        rep = np.repeat(np.arange(l), sizes)
+        indices = (np.concatenate([p[1] for p in parts]) + 2 * (rep - 1) * np.concatenate([p[2] for p in parts])
+                   + (nx + nz * rep) * np.concatenate([p[3] for p in parts]))
+        row_len = np.concatenate([np.full(len(bk["b"]), p[4], dtype=np.int32) for bk, p in zip(blocks, parts)])
+        indptr = np.zeros(len(row_len) + 1, dtype=np.int32)
+        np.cumsum(row_len, out=indptr[1:])
+        x0 = np.asarray(x0, dtype=float)
+        r = np.concatenate([bk["b"] for bk in blocks])
+        r[:len(blocks[0]["b"])] -= blocks[0]["start"] @ x0
+        if not free_end:
+            xf = np.asarray(xf, dtype=float)
+            r[len(r) - len(blocks[-1]["b"]):] -= blocks[-1]["end"] @ xf
+        return JunctionArrays(indptr, indices.astype(np.int32), np.concatenate([p[0] for p in parts]), r, l, nx, nz,
+                              x0, None if free_end else xf, self.junction_map)
 
     # ---- MILPs ------------------------------------------------------------------------------
     def milp(self, l: int, x0, xf, form: str = "bigm", predecessors: list[np.ndarray] | None = None,
@@ -426,19 +550,59 @@ class FormulationBuilder:
 
 
 class SequenceLP:
-    """The fixed-sequence LP (eq. (7) with pi fixed) on one reused, presolve-off Highs object."""
+    """The fixed-sequence LP (eq. (7) with pi fixed) on one reused, presolve-off Highs object.
 
-    def __init__(self, builder: "FormulationBuilder", presolve: str = "off"):
+    `form` "junction" (the default) solves `FormulationBuilder.junction_lp`, G zeta <= r, through its
+    dual, min r.y s.t. G^T y = 0, y >= 0, by primal simplex: y = 0 is feasible, the dual is bounded
+    (optimum 0) iff the sequence is admissible, and zeta is then the dual's row duals (its reduced
+    costs r - G zeta >= 0 are the polytope rows). The basis has one row per unknown (3 l - 2 for
+    n = 5) instead of one per row of the full model, which measured here about halves the
+    solve. "full" solves `sequence_lp` as it stands, for callers that read its Farkas ray
+    in that model's row order (sts's separating lines), and for n = 3, where no junction
+    coordinates exist.
+    """
+
+    def __init__(self, builder: "FormulationBuilder", presolve: str = "off", form: str = "junction"):
+        if form not in ("junction", "full"):
+            raise InputError(f"unknown sequence LP form {form!r}: choose junction or full")
         self.builder = builder
+        self.form = form if builder.n >= 4 else "full"  # n = 3: H(0) and H(T) overdetermine a segment
         self.h = new_highs()
         self.h.setOptionValue("presolve", presolve)
-        # measured on this library's sequence LPs: Dantzig pricing and no scaling are the fastest dual simplex
-        self.h.setOptionValue("simplex_dual_edge_weight_strategy", 0)
+        if self.form == "full":
+            # measured on this library's sequence LPs: Dantzig pricing and no scaling are the fastest dual simplex
+            self.h.setOptionValue("simplex_dual_edge_weight_strategy", 0)
+        else:
+            self.h.setOptionValue("simplex_strategy", 4)  # primal simplex on the dual
         self.h.setOptionValue("simplex_scale_strategy", 0)
         self.count = 0
+        if self.form == "junction":
+            builder._junction_blocks  # compile time: the per-polytope blocks, before any timed solve
 
     def solve(self, sequence, x0, xf) -> tuple[bool, np.ndarray | None]:
         """(admissible, omegas (l, n) or None). xf None tests only forward reachability from x0."""
+        if self.form == "full":
+            return self._solve_full(sequence, x0, xf)
+        model = self.builder.junction_lp(sequence, x0, xf)
+        self.count += 1
+        r, ncol = model.r, model.ncol
+        if ncol == 0:  # nothing free (n = 4, one segment from x0 to xf): the rows decide alone
+            ok = bool(np.all(r >= -self.builder.FEASIBILITY_TOL))
+            return ok, (model.omegas(np.zeros(0)) if ok else None)
+        # G^T column-wise is G row-wise: HiGHS takes G's CSR arrays as the dual's columns
+        nrow = len(r)
+        status = self.h.passModel(nrow, ncol, len(model.data), 1, 1, 0.0, r, np.zeros(nrow), np.full(nrow, INF),
+                                  np.zeros(ncol), np.zeros(ncol), model.indptr[:-1], model.indices, model.data,
+                                  np.zeros(nrow, dtype=np.int32))
+        if status == highspy.HighsStatus.kError:
+            raise RuntimeError("HiGHS refused the dual sequence LP (passModel returned kError)")
+        self.h.run()
+        if self.h.getModelStatus() != highspy.HighsModelStatus.kOptimal:
+            return False, None
+        zeta = np.asarray(self.h.getSolution().row_dual)
+        return True, model.omegas(zeta)
+
+    def _solve_full(self, sequence, x0, xf) -> tuple[bool, np.ndarray | None]:
         model = self.builder.sequence_lp(sequence, x0, xf)
         pass_arrays(self.h, model.c, model.A, model.row_lo, model.row_hi, model.col_lo, model.col_hi)
         self.h.run()

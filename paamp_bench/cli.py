@@ -540,7 +540,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="JSON: name, description, solver, option schemas")
 
     s = command("decompose", "build a system's certified polytope library (and its facts file)", cmd_decompose)
-    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--system", required=True, type=_system_arg, help="system id: Table I (1-8) or systems.json (9-20, the Bezier-order family)")
     s.add_argument("--method", default=DEFAULT_METHOD, choices=list(DECOMPOSE_METHODS), help="decomposition")
     s.add_argument("--seed", default=0, type=int, help="random seed (the build is deterministic given it)")
     s.add_argument("--out", help=f"output .npz (default: the method's committed file: results/libraries/"
@@ -558,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("certify", "derive and store a library's soundness certificate (re-checked on every load)",
                 cmd_certify)
-    s.add_argument("--system", type=int, required=True, help="Table-I system, 1-8")
+    s.add_argument("--system", type=int, required=True, help="system id: Table I (1-8) or systems.json (9-20, the Bezier-order family)")
     s.add_argument("--library", help="library .npz, rewritten in place (default: results/libraries/system-K.npz)")
     s.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     s.add_argument("--time-only", action="store_true",
@@ -567,7 +567,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("library-stats", "statistics of a library: size, rows, coverage of W_d, boundary sets",
                 cmd_library_stats)
-    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--system", required=True, type=_system_arg, help="system id: Table I (1-8) or systems.json (9-20, the Bezier-order family)")
     s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
     s.add_argument("--samples", type=_positive_int("--samples"), default=200_000,
                    help="uniform domain-box points for the coverage estimate")
@@ -580,7 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("solve", "solve one query and print the solution (exit 1 unless solved)", cmd_solve,
                 epilog="Method options (--option KEY=VALUE, JSON values):\n" + methods_help())
-    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--system", required=True, type=_system_arg, help="system id: Table I (1-8) or systems.json (9-20, the Bezier-order family)")
     s.add_argument("--method", default="sts", help="a registered method (see `methods`)")
     s.add_argument("--lmax", type=_finite_float("--lmax"), help="sts: heuristic l_max (same as --option lmax=)")
     s.add_argument("--max-candidates", type=_positive_int("--max-candidates"),
@@ -629,7 +629,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("replan", "answer a system's query set twice, by a cold planner (each query alone) and a warm "
                           "one (one planner keeps what it learns), and compare (exit 1 if an answer differs)",
                 cmd_replan, epilog="Method options (--option KEY=VALUE, JSON values):\n" + methods_help())
-    s.add_argument("--system", required=True, type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--system", required=True, type=_system_arg, help="system id: Table I (1-8) or systems.json (9-20, the Bezier-order family)")
     s.add_argument("--library", help="library .npz (default: results/libraries/system-K.npz)")
     s.add_argument("--method", default="sts", help="a registered method (see `methods`)")
     s.add_argument("--option", action="append", metavar="KEY=VALUE",
@@ -641,7 +641,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("export", "write the exact model a method solves (MPS or LP) with a JSON manifest; with --set, "
                           "a whole instance collection over the query sets", cmd_export)
-    s.add_argument("--system", type=_system_arg, help="Table-I system, 1-8")
+    s.add_argument("--system", type=_system_arg, help="system id: Table I (1-8) or systems.json (9-20, the Bezier-order family)")
     s.add_argument("--method", help="a builder MILP (bigm-highs, hull-scip, ...) or sts")
     s.add_argument("--horizon", type=_positive_int("--horizon"), help="segments l (MILPs; sts uses its plan's)")
     s.add_argument("--format", default="mps", choices=["mps", "lp"], help="file format")

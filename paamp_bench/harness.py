@@ -25,7 +25,7 @@ import numpy as np
 
 from .errors import InputError
 from .records import CellKey, Result
-from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
+from .systems import X0_DEFAULT, XF_DEFAULT, get_system
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ def failure_result(key: CellKey, status: str, message: str) -> Result:
     from formulations import REGISTRY
 
     track = REGISTRY[key.method].track if key.method in REGISTRY else ""
-    return Result(system=SYSTEMS[key.system].to_json(), method=key.method,
+    return Result(system=get_system(key.system).to_json(), method=key.method,
                   settings=dict(key.options, time_limit=key.time_limit), status=status, x0=list(key.x0),
                   xf=list(key.xf), message=message, track=track)
 

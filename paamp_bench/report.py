@@ -22,7 +22,7 @@ from .fsutil import atomic_write
 from .library import library_path, read_facts
 from .reachable import read_goal_set
 from .records import ROOT, STATUS_MEANING, Results, summarise
-from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
+from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, order_family
 
 SHIFT_MS = 1.0
 # The question a method answers is each record's `track` ("first plan" or "minimal horizon"), declared
@@ -541,15 +541,32 @@ def family_cells(cells: pd.DataFrame) -> pd.DataFrame:
     L_fam["size"] = [o.get(k) for o, k in zip(L_fam.options, layer_key)]
     L_fam = L_fam[only_layers]
     L_fam["family"] = "layers L"
-    out = pd.concat([m_fam, l_fam, L_fam], ignore_index=True)
+    n_fam = _order_family(c)
+    for fam in (m_fam, l_fam, L_fam):
+        fam["group"] = fam.system.astype(int)
+    out = pd.concat([m_fam, l_fam, L_fam, n_fam], ignore_index=True)
     # an answer (a plan, or a proof that there is none) is timed by its t_solve; a timeout is censored at
     # its limit; errors and searches that ended without an answer (not_found) are left out
     out = out[out["size"].notna() & out.status.isin(["solved", "infeasible", "timeout"])].copy()
     out["censored"] = out.status == "timeout"
     out["t_family_ms"] = np.where(out.censored, out.t_eff_ms, out.t_solve_ms.astype(float))
-    # a system seen at one size only says nothing about the growth
-    sizes = out.groupby(["family", "method", "system"])["size"].transform("nunique")
+    # a system (an order family's (T, u_max) pair) seen at one size only says nothing about the growth
+    sizes = out.groupby(["family", "method", "group"])["size"].transform("nunique")
     return out[sizes >= 2]
+
+
+def _order_family(c: pd.DataFrame) -> pd.DataFrame:
+    """The Bezier-order family: a method at its default options on the default library of every system of
+    an order family (`systems.order_family`: Table I's and `systems.json`'s systems sharing (T, u_max, d)),
+    for the methods run on a system beyond Table I; size n, group the family (its first Table-I id)."""
+    d = _default(c)
+    d = d[d.variant_label == "default"]
+    on_family = set(d[~d.system.isin(SYSTEMS)].method)
+    out = d[d.method.isin(on_family)].copy()
+    out["size"] = [get_system(int(sid)).n for sid in out.system]
+    out["group"] = [min(s.id for s in order_family(get_system(int(sid)))) for sid in out.system]
+    out["family"] = "Bezier order n"
+    return out
 
 
 def table_scaling(cells: pd.DataFrame) -> pd.DataFrame:
@@ -560,16 +577,16 @@ def table_scaling(cells: pd.DataFrame) -> pd.DataFrame:
     f = family_cells(cells)
     rows = []
     for (family, method), grp in f.groupby(["family", "method"]):
-        log_size = family.startswith("library")
-        fit = growth_fit(grp.t_family_ms + SHIFT_MS, grp["size"], grp.system, grp.censored, log_size)
-        what = "exponent: t ~ m^b" if log_size else "rate: t ~ e^(b L)" if family.startswith("layers") \
-            else "rate: t ~ e^(b l)"
+        log_size = family.startswith(("library", "Bezier"))
+        fit = growth_fit(grp.t_family_ms + SHIFT_MS, grp["size"], grp.group, grp.censored, log_size)
+        what = {"library size m": "exponent: t ~ m^b", "Bezier order n": "exponent: t ~ n^b",
+                "layers L": "rate: t ~ e^(b L)"}.get(family, "rate: t ~ e^(b l)")
         sizes = sorted(int(x) for x in grp["size"].unique())
         rows.append({"family": family, "method": method, "fit": what,
                      "b [95 % interval]": f"{fit.beta:.2f} [{fit.low:.2f}, {fit.high:.2f}]" if fit.ok else
                      "not identified", "per-step factor": "" if log_size or not fit.ok else f"{np.exp(fit.beta):.2f}",
                      "sizes": ", ".join(map(str, sizes)), "cells": fit.cells, "censored": fit.censored,
-                     "systems": fit.systems})
+                     "systems": fit.systems if family != "Bezier order n" else f"{fit.systems} (T, u_max) pairs"})
     return pd.DataFrame(rows)
 
 
@@ -623,6 +640,8 @@ def table_effort(cells: pd.DataFrame) -> pd.DataFrame:
 def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
     """Every table of the report, by name: what REPORT.md and README's section are written from. The
     query-set cells go to the replanning table only; every other table is of the swing-up cells."""
+    swing_up = cells[~cells.in_set]  # every system's, the order family's beyond Table I included
+    cells = cells[cells.system.isin(SYSTEMS)]  # every other table is of Table I's systems
     every, cells = cells, cells[~cells.in_set]
     detail, summary = table_formulations(cells)
     return {"ii": table_ii(cells), "iii": table_iii(cells), "precondition": table_precondition(cells),
@@ -631,7 +650,7 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "effort": table_effort(cells), "bnb_rules": table_bnb_rules(cells),
             "sts_learning": table_sts_learning(cells), "replanning": table_replanning(every),
             "query_sets": table_query_sets(every), "first_plan_length": table_first_plan_length(every),
-            "decompositions": table_decompositions(cells), "scaling": table_scaling(cells),
+            "decompositions": table_decompositions(cells), "scaling": table_scaling(swing_up),
             "direct": table_direct(every), "peers": table_peers(cells),
             "coverage_layers": table_coverage_layers({role: library_facts(role) for role in LIBRARY_ROLES})}
 
@@ -912,7 +931,7 @@ def plot_scaling(cells: pd.DataFrame, out_dir: Path) -> Path | None:
     f = family_cells(cells)
     if f.empty:
         return None
-    fams = [fam for fam in ("library size m", "horizon l", "layers L") if fam in set(f.family)]
+    fams = [fam for fam in ("library size m", "Bezier order n", "horizon l", "layers L") if fam in set(f.family)]
     tracks = [t for t in ("minimal horizon", "first plan") if t in set(f.track)]
     methods = sorted(set(f.method))
     palette = plt.get_cmap("tab20")
@@ -941,19 +960,21 @@ def _scaling_panel(ax, g: pd.DataFrame, fam: str, colour: dict, ticker) -> None:
         t = gm.t_family_ms + SHIFT_MS
         # the default library's size differs a little per system: the line joins the medians of each family
         # member (the k-th size of every system), drawn at its median size
-        member = gm.groupby("system")["size"].rank(method="dense")
+        member = gm.groupby("group")["size"].rank(method="dense")
         med = pd.DataFrame({"size": gm["size"], "t": t}).groupby(member).median()
         ax.plot(med["size"], med["t"], "-", color=color, lw=1.5)
         ax.scatter(gm["size"][~gm.censored], t[~gm.censored], color=color, s=12, alpha=0.6)
         ax.scatter(gm["size"][gm.censored], t[gm.censored], facecolors="none", edgecolors=color, s=30, marker="^")
     ax.set_yscale("log")
-    if fam.startswith("library") and len(g):
+    log_x = fam.startswith(("library", "Bezier"))
+    if log_x and len(g):
         ax.set_xscale("log")
         # plain numbers at the family's sizes: the default log labels (3 x 10^1, ...) overlap
-        ax.set_xticks([t for t in (25, 50, 100, 200, 400, 800) if g["size"].min() <= t <= g["size"].max()])
+        ticks = (25, 50, 100, 200, 400, 800) if fam.startswith("library") else tuple(range(3, 13))
+        ax.set_xticks([t for t in ticks if g["size"].min() <= t <= g["size"].max()])
         ax.xaxis.set_major_formatter(ticker.ScalarFormatter())
         ax.xaxis.set_minor_formatter(ticker.NullFormatter())
-    ax.set_xlabel(fam + (" (log)" if fam.startswith("library") else ""))
+    ax.set_xlabel(fam + (" (log)" if log_x else ""))
     ax.set_ylabel(f"t_solve + {SHIFT_MS:g} ms (log)")
     ax.grid(True, which="both", alpha=0.3)
     if g.empty:
@@ -1111,9 +1132,10 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
         raise InputError(f"--out {out}: give a file name in an existing folder")
     if update_readme is None:
         update_readme = location.resolve() == (ROOT / "results" / "records").resolve()
-    every = cell_table(frame)
-    t = tables(every)
-    cells = every[~every.in_set]  # the swing-up cells the plots draw
+    every_system = cell_table(frame)
+    t = tables(every_system)
+    every = every_system[every_system.system.isin(SYSTEMS)]  # the Bezier-order family's beyond Table I are
+    cells = every[~every.in_set]  # drawn in the scaling plot only; the swing-up cells the other plots draw
     facts = library_facts()
     roles = sorted(set(cells.library_role), key=lambda r: (r != "default", r))
     plots = out.parent / "plots"
@@ -1138,7 +1160,7 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
             parts += [_md(t["formulations_detail"]), ""]
     tr, ph = plot_trajectories(cells, plots), plot_phase(cells, facts, plots)
     pp = plot_performance_profile(every, plots)
-    sc = plot_scaling(cells, plots)
+    sc = plot_scaling(every_system[~every_system.in_set], plots)
     lb = plot_libraries(cells, plots)
     cl = plot_coverage_layers(plots)
     parts += ["## Plots\n"]

@@ -38,7 +38,7 @@ from .fsutil import atomic_write
 from .leases import DEFAULT_TTL_S, Lease, claim
 from .harness import Cell, CellProcess, calibration_ms, failure_result, run_cell, variant
 from .records import ROOT, CellKey, Provenance, Record, Result, canonical_digest, hash_files, method_code_files, record_file_name
-from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT
+from .systems import ALL_SYSTEMS, SYSTEMS, X0_DEFAULT, XF_DEFAULT
 
 GRID_DIR = ROOT / "grids"
 RESULTS = ROOT / "results"
@@ -146,8 +146,8 @@ def expand(grid: dict, systems: list[int] | None = None, methods: list[str] | No
                              "(the whole query list through one planner, in order)")
         chosen = [s for s in entry.get("systems", sorted(SYSTEMS)) if not systems or s in systems]
         for sid in chosen:
-            if sid not in SYSTEMS:
-                raise InputError(f"grid names unknown system {sid!r}")
+            if sid not in ALL_SYSTEMS:
+                raise InputError(f"grid names unknown system {sid!r}: valid ids are {sorted(ALL_SYSTEMS)}")
             queries = _queries(entry, sid)
             if not queries:
                 raise InputError(f"grid entry {entry!r}: no query for system {sid} (an empty query list or set)")

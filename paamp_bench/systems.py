@@ -1,4 +1,9 @@
-"""The eight systems of the paper's Table I, as immutable data.
+"""The eight systems of the paper's Table I, and the scaling families' systems, as immutable data.
+
+Table I is written here (`SYSTEMS`, ids 1-8). Further systems are data: `systems.json` beside this
+module lists them (id, n, T, u_max, optionally d and a note), so that a family (the Bezier orders
+n = 4..8 at Table I's (T, u_max) pairs) grows by a file entry and a library build, not by code.
+`get_system` answers for both; `ALL_SYSTEMS` holds both.
 
 A system fixes the segment model (n, T, d), the torque limit u_max and the
 bounded domain box in which polytopes live. W_d is periodic in q0, so the box
@@ -9,8 +14,10 @@ at the bottom).
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 
@@ -105,15 +112,56 @@ SYSTEMS: dict[int, System] = {
 }
 
 
+FAMILY_FILE = Path(__file__).with_name("systems.json")
+
+
+def load_family_systems(path: Path = FAMILY_FILE) -> dict[int, System]:
+    """The systems listed in `path` (`{"systems": [{"id", "n", "T", "u_max", "d"?, "note"?}, ...]}`).
+
+    Ids must be integers above Table I's and unique; a missing file lists none. Every entry is
+    checked as a System is (n, T, d, u_max), so a bad file fails on import with its entry named.
+    """
+    if not path.is_file():
+        return {}
+    try:
+        entries = json.loads(path.read_text())["systems"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not a systems file ({exc})") from None
+    out: dict[int, System] = {}
+    for entry in entries:
+        sid = entry.get("id") if isinstance(entry, dict) else None
+        if isinstance(sid, bool) or not isinstance(sid, int) or sid in SYSTEMS or sid in out or sid < 1:
+            raise InputError(f"{path}: system id {sid!r} must be a new positive integer (Table I holds 1-8)")
+        unknown = set(entry) - {"id", "n", "T", "u_max", "d", "note"}
+        if unknown:
+            raise InputError(f"{path}: system {sid} has unknown fields {sorted(unknown)}")
+        try:
+            out[sid] = System(sid, int(entry["n"]), float(entry["T"]), float(entry["u_max"]), int(entry.get("d", 11)))
+        except KeyError as exc:
+            raise InputError(f"{path}: system {sid} lacks {exc}") from None
+    return out
+
+
+FAMILY_SYSTEMS: dict[int, System] = load_family_systems()
+ALL_SYSTEMS: dict[int, System] = {**SYSTEMS, **FAMILY_SYSTEMS}
+
+
 def get_system(system_id: int | str) -> System:
-    """The Table-I system with this id; InputError naming the valid ids otherwise."""
+    """The system with this id (Table I or `systems.json`); InputError naming the valid ids otherwise."""
+    valid = f"valid ids are {sorted(ALL_SYSTEMS)}"
     try:
         key = int(system_id)
     except (TypeError, ValueError):
-        raise InputError(f"unknown system {system_id!r}: valid ids are {sorted(SYSTEMS)}") from None
-    if key not in SYSTEMS or str(system_id).strip() not in {str(key), f"{key}.0"}:
-        raise InputError(f"unknown system {system_id!r}: valid ids are {sorted(SYSTEMS)}")
-    return SYSTEMS[key]
+        raise InputError(f"unknown system {system_id!r}: {valid}") from None
+    if key not in ALL_SYSTEMS or str(system_id).strip() not in {str(key), f"{key}.0"}:
+        raise InputError(f"unknown system {system_id!r}: {valid}")
+    return ALL_SYSTEMS[key]
+
+
+def order_family(system: System) -> list[System]:
+    """The Bezier-order family of `system`: every known system with its (T, u_max, d), by n."""
+    same = [s for s in ALL_SYSTEMS.values() if (s.T, s.u_max, s.d) == (system.T, system.u_max, system.d)]
+    return sorted(same, key=lambda s: s.n)
 
 
 def systems_table() -> "list[dict]":

@@ -55,7 +55,7 @@ def test_every_flag_has_help():
 
 
 @pytest.mark.parametrize("args,needle", [
-    (["solve", "--system", "9"], "unknown system '9'"),
+    (["solve", "--system", "21"], "unknown system '21'"),
     (["solve", "--system", "x"], "unknown system 'x'"),
     (["solve", "--system", "8", "--method", "nope"], "unknown method 'nope'"),
     (["solve", "--system", "8", "--time-limit", "nan"], "--time-limit must be finite"),

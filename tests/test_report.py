@@ -317,3 +317,56 @@ def test_scaling_table_reads_the_families_from_cells():
     assert ("layers L", "bigm-highs") not in table.index and ("horizon l", "bigm-highs") not in table.index
     sts_row = table.loc[("layers L", "sts")]
     assert sts_row["b [95 % interval]"].startswith("0.20") and sts_row["cells"] == 6 and sts_row["sizes"] == "6, 9, 12"
+
+
+def test_scaling_table_fits_the_bezier_order_family():
+    """Default cells of sts on two (T, u_max) pairs across n = 4..8 (Table I's n = 5, 6 and systems.json's
+    n = 4, 7, 8), made with t = c_pair n^2: the order family's exponent is 2 with one intercept per pair; a
+    method run on Table I only has no order family, and the family's systems stay out of every other family."""
+    import pandas as pd
+
+    from paamp_bench.report import table_scaling
+    from paamp_bench.systems import get_system, order_family
+
+    rows = []
+    for base, c in ((1, 1.0), (2, 7.0)):
+        family = order_family(get_system(base))
+        assert [s.n for s in family] == [4, 5, 6, 7, 8]
+        for s in family:
+            t = c * s.n ** 2 - 1.0  # the fit takes t_solve + 1 ms
+            rows.append(dict(system=s.id, method="sts", library_role="default", variant_label="default", variant={},
+                             options={"lmax": 9.0}, status="solved", t_eff_ms=t, t_solve_ms=t, in_set=False))
+    for sid in (1, 5):
+        rows.append(dict(system=sid, method="bigm-highs", library_role="default", variant_label="default",
+                         variant={}, options={}, status="solved", t_eff_ms=5.0, t_solve_ms=5.0, in_set=False))
+    table = table_scaling(pd.DataFrame(rows)).set_index(["family", "method"])
+    row = table.loc[("Bezier order n", "sts")]
+    assert row["b [95 % interval]"].startswith("2.00") and row["fit"] == "exponent: t ~ n^b"
+    assert row["cells"] == 10 and row["sizes"] == "4, 5, 6, 7, 8" and row["systems"] == "2 (T, u_max) pairs"
+    assert list(table.index) == [("Bezier order n", "sts")]
+
+
+def test_systems_file_lists_the_order_family_and_refuses_bad_entries(tmp_path):
+    """systems.json gives ids 9-20 (n = 4, 7, 8 at each Table-I (T, u_max) pair); a file reusing a Table-I id,
+    naming an unknown field or an invalid n is refused with the entry named."""
+    import json
+
+    from paamp_bench.errors import InputError
+    from paamp_bench.systems import FAMILY_SYSTEMS, SYSTEMS, get_system, load_family_systems
+
+    assert sorted(FAMILY_SYSTEMS) == list(range(9, 21))
+    pairs = {(s.T, s.u_max) for s in SYSTEMS.values()}
+    assert {(s.T, s.u_max) for s in FAMILY_SYSTEMS.values()} == pairs
+    assert sorted({s.n for s in FAMILY_SYSTEMS.values()}) == [4, 7, 8]
+    assert get_system("13").n == 7
+    with pytest.raises(InputError, match="valid ids"):
+        get_system(21)
+    for bad, words in (({"id": 3, "n": 5, "T": 1, "u_max": 1}, "new positive integer"),
+                       ({"id": 30, "n": 5, "T": 1, "u_max": 1, "colour": "red"}, "unknown fields"),
+                       ({"id": 30, "n": 2, "T": 1, "u_max": 1}, "n must be"),
+                       ({"id": 30, "T": 1, "u_max": 1}, "lacks")):
+        path = tmp_path / "systems.json"
+        path.write_text(json.dumps({"systems": [bad]}))
+        with pytest.raises(InputError, match=words):
+            load_family_systems(path)
+    assert load_family_systems(tmp_path / "absent.json") == {}
