@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 from .errors import InputError
-from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, systems_table
+from .systems import ALL_SYSTEMS, FAMILY_SYSTEMS, SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, systems_table
 from .decompose import DEFAULT_METHOD, METHODS as DECOMPOSE_METHODS
 
 
@@ -75,10 +75,13 @@ def _print_table(rows: list[dict]) -> None:
 # ---- commands --------------------------------------------------------------------------------
 def cmd_systems(args) -> int:
     if args.json:
-        print(json.dumps([s.to_json() for s in SYSTEMS.values()], indent=2))
+        print(json.dumps([s.to_json() for s in ALL_SYSTEMS.values()], indent=2))
     else:
         print("Table I: the eight systems (d torque samples at t_k = k T/(d-1))")
         _print_table(systems_table())
+        if FAMILY_SYSTEMS:
+            print("\nBeyond Table I (paamp_bench/systems.json; the Bezier-order family)")
+            _print_table(systems_table(FAMILY_SYSTEMS))
     return 0
 
 

@@ -164,10 +164,10 @@ def order_family(system: System) -> list[System]:
     return sorted(same, key=lambda s: s.n)
 
 
-def systems_table() -> "list[dict]":
-    """Table I as rows (id, n, T, u_max, d, domain)."""
+def systems_table(systems: "dict[int, System] | None" = None) -> "list[dict]":
+    """Systems as rows (id, n, T, u_max, d, domain): Table I unless `systems` is given."""
     return [
         {"id": s.id, "n": s.n, "T": s.T, "u_max": s.u_max, "d": s.d,
          "q0_range": f"[{s.box_lower[0]:.3f}, {s.box_upper[0]:.3f}]", "c_max": s.c_max}
-        for s in SYSTEMS.values()
+        for s in (SYSTEMS if systems is None else systems).values()
     ]

@@ -26,7 +26,8 @@ def test_systems_table_and_json():
     assert code == 0 and "u_max" in out
     code, out, _ = run("systems", "--json")
     data = json.loads(out)
-    assert [s["id"] for s in data] == list(range(1, 9))
+    assert [s["id"] for s in data] == list(range(1, 21))  # Table I, then systems.json's order family
+    assert data[8]["n"] == 4 and data[19]["n"] == 8 and data[19]["T"] == 1.0 and data[19]["u_max"] == 0.6
     assert data[7]["n"] == 6 and data[7]["T"] == 1.0 and data[7]["u_max"] == 0.6 and data[7]["n_samples"] == 11
     assert len(data[7]["sample_times"]) == 11
 
