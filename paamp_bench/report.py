@@ -22,7 +22,7 @@ from .fsutil import atomic_write
 from .library import library_path, read_facts
 from .reachable import read_goal_set
 from .records import ROOT, STATUS_MEANING, Results, summarise
-from .systems import SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, order_family
+from .systems import FAMILY_SYSTEMS, SYSTEMS, X0_DEFAULT, XF_DEFAULT, get_system, order_family
 
 SHIFT_MS = 1.0
 # The question a method answers is each record's `track` ("first plan" or "minimal horizon"), declared
@@ -118,6 +118,28 @@ def table_systems(facts: dict[int, dict | None]) -> pd.DataFrame:
         row["W_d within u_max for all t (grid)"] = _fmt(ceiling.get("share_all"), 4)
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def table_order_family() -> pd.DataFrame:
+    """The Bezier-order family's libraries (stored facts): per system of `systems.json` with a library, its
+    (T, u_max) pair's Table-I system, n, m, rows, held-out coverage of W_d and near x0/xf, build and
+    certificate seconds; systems without a library yet say so."""
+    rows = []
+    for sid, s in FAMILY_SYSTEMS.items():
+        base = min(x.id for x in order_family(s))
+        f = read_facts(library_path(sid)) if library_path(sid).is_file() else None
+        row = {"W #": sid, "pair of": base, "n": s.n, "T (s)": s.T, "u_max (Nm)": s.u_max}
+        if f is None:
+            row["m"] = "no library yet (decompose --system %d)" % sid
+        else:
+            st, cov = f.get("stats", {}), f.get("coverage") or {}
+            row.update({"m": st.get("m"), "rows (median)": st.get("rows_median"),
+                        "coverage": _fmt(cov.get("coverage_of_W_d"), 3),
+                        "near x0": _fmt(cov.get("coverage_near_x0"), 3), "near xf": _fmt(cov.get("coverage_near_xf"), 3),
+                        "build (s)": _fmt(st.get("build_seconds"), 0),
+                        "certificate (s)": _fmt(f.get("certificate_seconds"), 0)})
+        rows.append(row)
+    return pd.DataFrame(rows).fillna("")
 
 
 def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.DataFrame:
@@ -652,7 +674,8 @@ def tables(cells: pd.DataFrame) -> dict[str, pd.DataFrame]:
             "query_sets": table_query_sets(every), "first_plan_length": table_first_plan_length(every),
             "decompositions": table_decompositions(cells), "scaling": table_scaling(swing_up),
             "direct": table_direct(every), "peers": table_peers(cells),
-            "coverage_layers": table_coverage_layers({role: library_facts(role) for role in LIBRARY_ROLES})}
+            "coverage_layers": table_coverage_layers({role: library_facts(role) for role in LIBRARY_ROLES}),
+            "order_family": table_order_family()}
 
 
 # The report's table sections in order: (table name in tables(), heading, one explanatory paragraph).
@@ -730,7 +753,8 @@ SECTIONS = (
      "also its conversion to a conic program); every solver runs single-threaded with the cell's time limit "
      "(120 s, extended tier). `horizons L tried` lists each horizon's outcome. bnb, the fastest MILP of the "
      "minimal-horizon track and direct transcription are the same run's records."),
-    ("scaling", "Scaling families: how solve time grows with the library size, the horizon and the layers",
+    ("scaling", "Scaling families: how solve time grows with the library size, the Bezier order, the horizon and the "
+                "layers",
      "Library size: each method at its default options on libraries of the default method (ellipsoid-band): "
      "the nested sub-libraries `first-M` (the first M polytopes of the default library in build order, "
      "certificate kept; `python -m paamp_bench subset`), the default library itself (200 regions grown), and "
@@ -740,13 +764,21 @@ SECTIONS = (
      "below the minimal horizon the answer is a proof of infeasibility). Layers: the methods whose one model "
      "or tree holds L segment layers (bnb-any, the layered MILPs, the graphs of convex sets) at max_horizon = L, "
      "and sts at max_segments = L (walks of at most L segments): plans of at most L segments (below the minimal "
-     "horizon: a proof that there is none, except for sts, whose search ends not_found without a proof, left out). Fit: log(t_solve + "
-     f"{SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m (exponent) or l, L (rate), by maximum likelihood "
+     "horizon: a proof that there is none, except for sts, whose search ends not_found without a proof, left out). "
+     "Bezier order: each method at its default options on the default library of every system of a (T, u_max) "
+     "pair, Table I's n = 5 and 6 and `systems.json`'s n = 4, 7 and 8 (the next table), one intercept per pair. "
+     f"Fit: log(t_solve + {SHIFT_MS:g} ms) = a_system + b f(size) + noise, f = log m, log n (exponent) or l, L "
+     "(rate), by maximum likelihood "
      "with the timed-out cells right-censored at their limit (a Tobit model; they are neither dropped nor "
      "counted at the limit), and the 95 % percentile interval over 200 bootstrap resamples of the cells "
      "within each system (`paamp_bench/scaling.py`). An answer, a plan or a proof that there is none, counts at its "
      "t_solve; failed and not_found cells are left out, and so is a system seen at one size only. The plot "
      "shows the medians."),
+    ("order_family", "The Bezier-order family's libraries",
+     "Systems 9-20 (`paamp_bench/systems.json`), built by `decompose --system K` with the default method "
+     "(ellipsoid-band, seed 0) on 2 workers; coverage is of each system's own held-out reference sample of W_d; "
+     "`pair of` is the Table-I system with the same (T, u_max). Their cells enter the Bezier-order family above "
+     "and no other table."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
      "Each row switches rules off (or the hull relaxation on) against the default (graph, distance, prefix on; "
      "backward 2 with 64 directions; forward polygons up to 6 segments deep with 32 directions, the meet in the "

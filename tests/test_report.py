@@ -370,3 +370,25 @@ def test_systems_file_lists_the_order_family_and_refuses_bad_entries(tmp_path):
         with pytest.raises(InputError, match=words):
             load_family_systems(path)
     assert load_family_systems(tmp_path / "absent.json") == {}
+
+
+def test_order_family_table_reads_each_library_or_says_it_is_missing():
+    """One row per system of systems.json: a built library's m, n and (T, u_max) pair from its file, the
+    others marked as not built."""
+    from paamp_bench.library import library_path, load_library
+    from paamp_bench.report import table_order_family
+    from paamp_bench.systems import FAMILY_SYSTEMS
+
+    table = table_order_family().set_index("W #")
+    assert list(table.index) == sorted(FAMILY_SYSTEMS)
+    built = 0
+    for sid, s in FAMILY_SYSTEMS.items():
+        row = table.loc[sid]
+        assert row["n"] == s.n and (row["T (s)"], row["u_max (Nm)"]) == (s.T, s.u_max)
+        if library_path(sid).is_file():
+            built += 1
+            assert row["m"] == load_library(library_path(sid), sid).m
+            assert 0 < float(row["coverage"]) <= 1
+        else:
+            assert str(row["m"]).startswith("no library yet")
+    assert built >= 5  # systems 9-13 are committed
