@@ -472,7 +472,7 @@ def cmd_results(args) -> int:
     from .records import Results
 
     if args.prune:
-        return _prune(_records(args))
+        return _prune(_records(args), args.replaced_only)
     if args.format == "parquet" and not args.out:
         raise InputError("--format parquet needs --out FILE")
     results = Results.load(_records(args))
@@ -490,14 +490,15 @@ def cmd_results(args) -> int:
     return 0
 
 
-def _prune(folder: Path) -> int:
+def _prune(folder: Path, replaced_only: bool = False) -> int:
     """Delete a records folder's superseded record files (older code or library, or a newer record of the
-    same cell and repeat): what the report, regress and the runner never read again."""
+    same cell and repeat): what the report, regress and the runner never read again. replaced_only: only
+    those a current record of the same cell and repeat replaces (the rest still inform `run-all --plan`)."""
     from .records import superseded_files
 
     if not folder.is_dir():
         raise InputError(f"--prune {folder}: give a records folder")
-    stale, current = superseded_files(folder)
+    stale, current = superseded_files(folder, replaced_only)
     for path in stale:
         path.unlink()
     print(f"{len(stale)} superseded records removed from {folder}, {current} current ones kept"
@@ -709,6 +710,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--prune", action="store_true",
                    help="delete the superseded record files of --results instead (older code or library, or "
                         "replaced by a newer record of the same cell and repeat); export nothing")
+    s.add_argument("--replaced-only", action="store_true",
+                   help="with --prune: delete only the records a current one of the same cell and repeat replaces, "
+                        "and keep those of cells not re-measured yet (run-all --plan estimates from them)")
     return p
 
 

@@ -468,11 +468,19 @@ def record_files(folder: Path) -> list[tuple[Path, Record]]:
     return out
 
 
-def superseded_files(folder: Path) -> tuple[list[Path], int]:
-    """The record files of a folder that are not current (`Results.current_mask`), and how many are."""
+def superseded_files(folder: Path, replaced_only: bool = False) -> tuple[list[Path], int]:
+    """The record files of a folder that are not current (`Results.current_mask`), and how many are.
+
+    replaced_only: only those whose cell and repeat have a current record; a stale record of a cell not
+    re-measured yet stays, since `run-all --plan` estimates the pending work from its wall time.
+    """
     pairs = record_files(folder)
     mask = Results.from_records([r for _, r in pairs]).current_mask() if pairs else np.zeros(0, dtype=bool)
-    return [path for (path, _), keep in zip(pairs, mask) if not keep], int(mask.sum())
+    stale = [(path, r) for (path, r), keep in zip(pairs, mask) if not keep]
+    if replaced_only:
+        fresh = {(r.key.digest, r.repeat) for (_, r), keep in zip(pairs, mask) if keep}
+        stale = [(path, r) for path, r in stale if (r.key.digest, r.repeat) in fresh]
+    return [path for path, _ in stale], int(mask.sum())
 
 
 def _read_export(path: Path):

@@ -203,6 +203,32 @@ def test_prune_removes_exactly_the_superseded_records(tiny_run, tmp_path, monkey
     assert main(["results", "--prune", "--results", str(work / "newer.json")]) == 2  # a folder only
 
 
+def test_prune_replaced_only_keeps_the_stale_records_of_cells_not_re_measured(tiny_run, tmp_path, monkeypatch):
+    """`results --prune --replaced-only` deletes a record only when a current one of the same cell and repeat
+    replaces it: after an edit to bnb.py its two stale records stay (nothing replaces them yet, and
+    `run-all --plan` estimates from them) while an sts record with a newer twin goes; once bnb is re-measured
+    the two old ones go too (bnb's one cell has two repeats)."""
+    code = _code_copy(tmp_path, monkeypatch)
+    work = tmp_path / "records"
+    shutil.copytree(tiny_run, work)
+    with open(code / "formulations" / "bnb.py", "a") as f:
+        f.write("\n# an edit: bnb's two records go stale\n")
+    replaced = next(p for p in sorted(work.glob("*.json")) if json.loads(p.read_text())["key"]["method"] == "sts")
+    newer = json.loads(replaced.read_text())
+    newer["provenance"]["timestamp"] = "2999-01-01T00:00:00+00:00"
+    (work / "newer.json").write_text(json.dumps(newer))
+    bnb_files = sorted(p.name for p in work.glob("*.json") if json.loads(p.read_text())["key"]["method"] == "bnb")
+    assert len(bnb_files) == 2 and len(list(work.glob("*.json"))) == 7  # bnb's one cell, two repeats
+    assert main(["results", "--prune", "--replaced-only", "--results", str(work)]) == 0
+    left = sorted(p.name for p in work.glob("*.json"))
+    assert len(left) == 6 and replaced.name not in left and set(bnb_files) <= set(left)
+    assert run_grid(expand(TINY), work, workers=1, progress=False)["ran"] >= 2  # bnb's (and the renamed sts)
+    assert main(["results", "--prune", "--replaced-only", "--results", str(work)]) == 0
+    left = sorted(p.name for p in work.glob("*.json"))
+    assert len(left) == 6 and not set(bnb_files) & set(left)
+    assert len(Results.load(work).current()) == 6
+
+
 def test_regress_detects_doctored_baselines(tiny_run, tmp_path):
     base = Results.load(tiny_run).frame
     assert compare(base, base, 3.0).empty
