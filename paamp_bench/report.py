@@ -120,17 +120,22 @@ def table_systems(facts: dict[int, dict | None]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def _pair_of(system_id: int) -> int:
+    """The id naming a system's Bezier-order family: the smallest id sharing its (T, u_max, d)."""
+    return min(s.id for s in order_family(get_system(int(system_id))))
+
+
 def table_order_family() -> pd.DataFrame:
     """The Bezier-order family's libraries (stored facts): per system of `systems.json` with a library, its
     (T, u_max) pair's Table-I system, n, m, rows, held-out coverage of W_d and near x0/xf, build and
     certificate seconds; systems without a library yet say so."""
     rows = []
     for sid, s in FAMILY_SYSTEMS.items():
-        base = min(x.id for x in order_family(s))
         f = read_facts(library_path(sid)) if library_path(sid).is_file() else None
-        row = {"W #": sid, "pair of": base, "n": s.n, "T (s)": s.T, "u_max (Nm)": s.u_max}
+        row = {"W #": sid, "pair of": _pair_of(sid), "n": s.n, "T (s)": s.T, "u_max (Nm)": s.u_max}
         if f is None:
-            row["m"] = "no library yet (decompose --system %d)" % sid
+            row.update({"m": f"no library yet (decompose --system {sid})", "rows (median)": "", "coverage": "",
+                        "near x0": "", "near xf": "", "build (s)": "", "certificate (s)": ""})
         else:
             st, cov = f.get("stats", {}), f.get("coverage") or {}
             row.update({"m": st.get("m"), "rows (median)": st.get("rows_median"),
@@ -139,7 +144,7 @@ def table_order_family() -> pd.DataFrame:
                         "build (s)": _fmt(st.get("build_seconds"), 0),
                         "certificate (s)": _fmt(f.get("certificate_seconds"), 0)})
         rows.append(row)
-    return pd.DataFrame(rows).fillna("")
+    return pd.DataFrame(rows)
 
 
 def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.DataFrame:
@@ -586,7 +591,7 @@ def _order_family(c: pd.DataFrame) -> pd.DataFrame:
     on_family = set(d[~d.system.isin(SYSTEMS)].method)
     out = d[d.method.isin(on_family)].copy()
     out["size"] = [get_system(int(sid)).n for sid in out.system]
-    out["group"] = [min(s.id for s in order_family(get_system(int(sid)))) for sid in out.system]
+    out["group"] = [_pair_of(sid) for sid in out.system]
     out["family"] = "Bezier order n"
     return out
 
