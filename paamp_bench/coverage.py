@@ -1,18 +1,20 @@
 """Coverage of W_d as a first-class statistic: committed reference samples and what a library covers.
 
-A reference sample is uniform on W_d inside the domain box, drawn by exact box rejection
-(W_d is 0.016-0.31 % of the box, so a vectorised draw of tens of millions of box points
-takes seconds). Two more are uniform on the parts of W_d whose segments start near x0
-(start state within 0.5 rad and 1 rad/s of x0: a sub-box of (q0, c_0)) or end near xf
-(end state within the same distances of xf: rejection on the end state). They are drawn
-once per system with a fixed seed, committed under `results/reference/`, and never used
-to build a library (held out): coverage is the fraction of each that the union of
-polytopes contains, with its binomial standard error.
+A reference sample is uniform on W_d inside the domain box, drawn by exact rejection from a
+proposal region that contains it (`PROPOSALS`): the domain box itself up to n = 7 (W_d is 0.016-0.31 %
+of the box at n = 5, 6, so a vectorised draw of tens of millions of box points takes seconds), and from
+n = 8 a parallelepiped on the curvature (`Proposal`), since the box's acceptance falls to about 1e-6
+there. Two more are uniform on the parts of W_d whose segments start near x0 (start state within
+0.5 rad and 1 rad/s of x0: a sub-box of (q0, c_0)) or end near xf (end state within the same distances
+of xf: rejection on the end state). They are drawn once per system with a fixed seed, committed under
+`results/reference/`, and never used to build a library (held out): coverage is the fraction of each
+that the union of polytopes contains, with its binomial standard error.
 """
 
 from __future__ import annotations
 
 import json
+from itertools import combinations
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +34,8 @@ def _end_state(system: System, omega: np.ndarray) -> np.ndarray:
 
 
 def _region_box(system: System, region: str) -> tuple[np.ndarray, np.ndarray]:
-    """The box a region's points are drawn from (the start-state sub-box for x0, the end-velocity one
-    for xf; the end angle is rejected in `_batch_points`)."""
+    """The box a region's points lie in (the start-state sub-box for x0, the end-velocity one for xf;
+    the end angle is rejected in `_batch_points`)."""
     lo, hi = system.box_lower.copy(), system.box_upper.copy()
     if region == "x0":  # the start state (q0, c_0) is the first two coordinates: a sub-box, still uniform
         lo[:2] = np.maximum(lo[:2], np.asarray(X0_DEFAULT) - NEAR)
@@ -43,16 +45,75 @@ def _region_box(system: System, region: str) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _batch_points(system: System, region: str, seed: int, index: int, batch: int) -> np.ndarray:
-    """The points of W_d in the region among box batch number `index` of the seed's stream. The stream
-    is PCG64's, one 64-bit draw per coordinate, so batch `index` starts `index * batch * n` draws in
-    (`advance`): any process draws exactly the batch a single sequential loop would."""
+# the proposal regions of the rejection draw; the box up to this order (the committed samples of n <= 7 and
+# the seed pools of their libraries were drawn from it, so they are redrawn bit for bit), the
+# parallelepiped above it. Acceptance of the `all` region measured on one seed: n = 5 1.4e-3 (box) against
+# 2.7e-2 (parallelepiped), n = 7 1.7e-5 against 2.7e-3
+PROPOSALS = ("box", "parallelepiped")
+BOX_PROPOSAL_MAX_N = 7
+
+
+def proposal_name(system: System) -> str:
+    """The proposal a system's samples are drawn from (`PROPOSALS`)."""
+    return "box" if system.n <= BOX_PROPOSAL_MAX_N else "parallelepiped"
+
+
+class Proposal:
+    """A region that contains W_d n (region box), uniform points in it, and its volume.
+
+    `box`: the region's box. `parallelepiped`: omega = L v with v = (q0, c_0, y), y_i = c_{i+1} - c_i
+    (L is unit lower triangular, so uniform in v is uniform in omega). qdd(t_k) = (M y)_k depends on y
+    alone, and a point of W_d has |u_max| >= |m l^2 qdd_k + m g l sin q_k|, so |(M y)_k| <= beta =
+    (u_max + m g l) / (m l^2) at every sample k. With S the n - 2 sample rows of M of largest |det M_S|,
+    the proposal is (q0, c_0) in the region's box in those coordinates and w = M_S y in [-beta, beta]^(n-2):
+    a parallelepiped that contains every point of W_d in the region box (W_d is inside it by the bound
+    above), so rejection from it is exact. Points outside the region box are rejected with the rest."""
+
+    def __init__(self, system: System, region: str, name: str | None = None) -> None:
+        self.name = name or proposal_name(system)
+        if self.name not in PROPOSALS:
+            raise InputError(f"proposal {self.name!r}: one of {PROPOSALS}")
+        self.lo, self.hi = _region_box(system, region)
+        n = system.n
+        if self.name == "box":
+            self.v_lo, self.v_hi, self.map = self.lo, self.hi, None
+            return
+        L = np.tril(np.ones((n, n)))
+        L[:, 0] = 0.0
+        L[0] = 0.0
+        L[0, 0] = 1.0  # omega_0 = q0; c_j = c_0 + y_0 + ... + y_{j-1}
+        M = (system.segment.sample_qdd_rows @ L)[:, 2:]
+        rows = max(combinations(range(len(M)), n - 2), key=lambda r: abs(np.linalg.det(M[list(r)])))
+        beta = (system.u_max + system.segment.pendulum.gravity_torque) / system.segment.pendulum.inertia
+        to_y = np.linalg.inv(M[list(rows)])
+        self.map = L @ np.block([[np.eye(2), np.zeros((2, n - 2))], [np.zeros((n - 2, 2)), to_y]])
+        self.v_lo = np.concatenate([self.lo[:2], np.full(n - 2, -beta)])
+        self.v_hi = np.concatenate([self.hi[:2], np.full(n - 2, beta)])
+
+    @property
+    def volume(self) -> float:
+        """Its volume in omega space (the box's, or the v box's times |det| of the map)."""
+        vol = float(np.prod(self.v_hi - self.v_lo))
+        return vol if self.map is None else vol * abs(float(np.linalg.det(self.map)))
+
+    def points(self, unit: np.ndarray) -> np.ndarray:
+        """Map uniform [0, 1)^n points (modified in place) to uniform points of the proposal."""
+        unit *= self.v_hi - self.v_lo  # in place: the same products and sums as lo + (hi - lo) * r
+        unit += self.v_lo
+        return unit if self.map is None else unit @ self.map.T
+
+
+def _batch_points(system: System, region: str, seed: int, index: int, batch: int,
+                  proposal: str | None = None) -> np.ndarray:
+    """The points of W_d in the region among proposal batch number `index` of the seed's stream. The
+    stream is PCG64's, one 64-bit draw per coordinate, so batch `index` starts `index * batch * n` draws
+    in (`advance`): any process draws exactly the batch a single sequential loop would."""
     rng = np.random.default_rng([seed, system.id, REGIONS.index(region)])
     rng.bit_generator.advance(index * batch * system.n)
-    lo, hi = _region_box(system, region)
-    pts = rng.random((batch, system.n))
-    pts *= hi - lo  # in place: the same products and sums as lo + (hi - lo) * r, without two copies
-    pts += lo
+    proposal = Proposal(system, region, proposal)
+    pts = proposal.points(rng.random((batch, system.n)))
+    if proposal.map is not None:
+        pts = pts[np.all((pts >= proposal.lo) & (pts <= proposal.hi), axis=1)]
     pts = pts[_may_be_feasible(system, pts)]
     ok = system.feasible(pts)  # the exact membership test decides, on the few points left
     if region == "xf":
@@ -61,17 +122,19 @@ def _batch_points(system: System, region: str, seed: int, index: int, batch: int
 
 
 def _batch_job(args) -> np.ndarray:
-    system_id, region, seed, index, batch = args
+    system_id, region, seed, index, batch, proposal = args
     from .systems import get_system
 
-    return _batch_points(get_system(system_id), region, seed, index, batch)
+    return _batch_points(get_system(system_id), region, seed, index, batch, proposal)
 
 
 def reference_sample(system: System, count: int, region: str = "all", seed: int = REFERENCE_SEED,
-                     batch: int = 1_000_000, workers: int = 1) -> tuple[np.ndarray, int]:
-    """(count uniform points of W_d in the region, box points drawn), by exact rejection of box batches
-    in stream order; with `workers` > 1 the batches are drawn `workers` at a time in processes, and the
-    sample (and the count drawn) is the same, bit for bit."""
+                     batch: int = 1_000_000, workers: int = 1,
+                     proposal: str | None = None) -> tuple[np.ndarray, int]:
+    """(count uniform points of W_d in the region, proposal points drawn), by exact rejection of batches
+    of the proposal (default the system's, `proposal_name`) in stream order; with `workers` > 1 the
+    batches are drawn `workers` at a time in processes, and the sample (and the count drawn) is the
+    same, bit for bit."""
     if region not in REGIONS:
         raise InputError(f"region {region!r}: one of {REGIONS}")
     kept, drawn, index = [], 0, 0
@@ -82,7 +145,8 @@ def reference_sample(system: System, count: int, region: str = "all", seed: int 
         pool = ProcessPoolExecutor(max_workers=workers)
     try:
         while sum(len(k) for k in kept) < count:
-            jobs = [(system.id, region, seed, index + i, batch) for i in range(4 * workers if pool else 1)]
+            jobs = [(system.id, region, seed, index + i, batch, proposal)
+                    for i in range(4 * workers if pool else 1)]
             found = list(pool.map(_batch_job, jobs)) if pool else [_batch_points(system, *jobs[0][1:])]
             index += len(jobs)
             for pts in found:  # in stream order, stopping where the sequential loop stops
@@ -124,10 +188,13 @@ def reference_path(system_id: int) -> Path:
 
 def write_reference(system: System, count: int = 10_000) -> Path:
     """Draw and save the three reference samples of a system (arrays all, x0, xf; meta JSON)."""
-    arrays, meta = {}, {"system": system.id, "seed": REFERENCE_SEED, "near": list(NEAR), "count": count}
+    name = proposal_name(system)
+    arrays, meta = {}, {"system": system.id, "seed": REFERENCE_SEED, "near": list(NEAR), "count": count,
+                        "proposal": name}
     for region in REGIONS:
         arrays[region], drawn = reference_sample(system, count, region)
-        meta[f"{region}_box_points_drawn"] = drawn
+        # "box_points_drawn" as the samples drawn from the box have always said it
+        meta[f"{region}_{'box' if name == 'box' else 'proposal'}_points_drawn"] = drawn
     REFERENCE_DIR.mkdir(parents=True, exist_ok=True)
     path = reference_path(system.id)
     atomic_write(path, lambda f: np.savez_compressed(f, meta=np.array(json.dumps(meta)), **arrays))

@@ -646,8 +646,9 @@ def _region_job(args):
 def seed_pools(system: System, seed: int, seeding: SeedingSettings, workers: int = 1) -> dict[str, np.ndarray]:
     """The seed samples of W_d (all, near x0, near xf), drawn with the build seed, so disjoint from the
     held-out reference sample (`coverage.REFERENCE_SEED`); only points with a torque margin are kept.
-    Drawn in box batches of 50 000 on `workers` processes: the same points as one process (the batch
-    size changes only how many box points are counted as drawn), about 2x faster on 2 cores, where
+    Drawn in batches of 50 000 proposal points (`coverage.Proposal`: the box up to n = 7, then the
+    curvature parallelepiped) on `workers` processes: the same points as one process (the batch size
+    changes only how many proposal points are counted as drawn), about 2x faster on 2 cores, where
     batches of 10^6 points gained nothing (the draw is memory-bound)."""
     from .coverage import reference_sample
 

@@ -1218,9 +1218,9 @@ def write_report(location: Path, out: Path | None = None, update_readme: bool | 
     parts += _section("Library statistics",
                       "Stored at decompose time (`library-stats --save`): coverage is the fraction of a "
                       "held-out reference sample of W_d (10 000 points, uniform on W_d in the domain box by exact "
-                      "box rejection, `results/reference/`) inside the union of polytopes, with its standard "
-                      "error; near x0 / xf: of reference points whose start (end) state is within 0.5 rad and "
-                      "1 rad/s of x0 (xf). "
+                      "rejection, docs/formats.md \"Reference samples of W_d\", `results/reference/`) inside "
+                      "the union of polytopes, with its standard error; near x0 / xf: of reference points "
+                      "whose start (end) state is within 0.5 rad and 1 rad/s of x0 (xf). "
                       "The exact columns are the oracle's (`certify.exact_torque_range`): the true max of |u| over "
                       "each polytope at the d sample times (what the certificate proves <= u_max) and at evenly "
                       "spaced times in [0, T] (exact at those times, not proved between them).",

@@ -1,4 +1,4 @@
-"""Reference samples of W_d (exact box rejection) and coverage measured on them."""
+"""Reference samples of W_d (exact rejection from the box or the curvature parallelepiped) and coverage measured on them."""
 
 import numpy as np
 import pytest
@@ -128,3 +128,64 @@ def test_coverage_by_torque_splits_w_d_by_its_peak_torque():
     lib = load_library(library_path(7, "continuous"), 7)
     top = coverage(lib, {"all": ref["all"][:3000]})["by_torque"][-1]
     assert top["share"] > 0 and top["covered"] == 0.0
+
+
+def test_parallelepiped_proposal_contains_the_committed_box_samples():
+    """Every point of W_d lies in the parallelepiped (its proof: |m l^2 qdd_k| <= u_max + m g l): the
+    committed box-drawn reference points of n = 5, 6 and 7, in each region, map inside its v box."""
+    from paamp_bench.coverage import Proposal
+    from paamp_bench.systems import get_system
+
+    for system_id in (1, 5, 13):
+        s = get_system(system_id)
+        ref = load_reference(s)
+        for region in ("all", "x0", "xf"):
+            prop = Proposal(s, region, "parallelepiped")
+            v = np.linalg.solve(prop.map, ref[region].T).T
+            assert np.all(v >= prop.v_lo - 1e-9) and np.all(v <= prop.v_hi + 1e-9), (system_id, region)
+            # and the bound is not vacuous: some point comes within half of a w bound
+            assert np.max(np.abs(v[:, 2:]) / prop.v_hi[2:]) > 0.5
+
+
+def test_parallelepiped_and_box_draw_the_same_distribution():
+    """The two exact rejection draws agree on system 1 (n = 5, where the box is cheap): the volume of W_d
+    estimated from each acceptance rate (proposal volume x accepted / drawn) within 4 standard errors,
+    and each coordinate's and the peak torque's distributions by a two-sample Kolmogorov-Smirnov test."""
+    from scipy.stats import ks_2samp
+
+    from paamp_bench.coverage import Proposal, _batch_points
+    from paamp_bench.systems import get_system
+
+    s = get_system(1)
+    draws = {"box": (10, 11), "parallelepiped": (1, 12)}
+    pts, vol = {}, {}
+    for name, (batches, seed) in draws.items():
+        pts[name] = np.vstack([_batch_points(s, "all", seed, i, 1_000_000, name) for i in range(batches)])
+        assert s.feasible(pts[name]).all() and s.in_box(pts[name]).all()
+        vol[name] = len(pts[name]) / (batches * 1e6) * Proposal(s, "all", name).volume
+    assert len(pts["parallelepiped"]) > 1.5 * len(pts["box"])  # 10x fewer draws, more points
+    se = np.hypot(*(vol[k] / np.sqrt(len(pts[k])) for k in draws))
+    assert abs(vol["box"] - vol["parallelepiped"]) < 4 * se
+    for j in range(s.n):
+        assert ks_2samp(pts["box"][:, j], pts["parallelepiped"][:, j]).pvalue > 1e-3
+    peak = s.segment.max_abs_torque
+    assert ks_2samp(peak(pts["box"]), peak(pts["parallelepiped"])).pvalue > 1e-3
+
+
+def test_systems_above_order_seven_draw_from_the_parallelepiped():
+    """n <= 7 keep the box (their committed samples are redrawn bit for bit above); n = 8 draws from the
+    parallelepiped, its points in W_d and in their regions, the same from two processes."""
+    from paamp_bench.coverage import proposal_name
+    from paamp_bench.systems import get_system
+
+    assert [proposal_name(get_system(k)) for k in (1, 5, 9, 13, 17)] == ["box"] * 4 + ["parallelepiped"]
+    s = get_system(17)
+    for region in ("all", "x0", "xf"):
+        pts, drawn = reference_sample(s, 50, region, seed=7, batch=200_000)
+        assert s.feasible(pts).all() and s.in_box(pts).all() and drawn % 200_000 == 0
+        if region == "x0":
+            assert np.all(np.abs(pts[:, :2] - X0_DEFAULT) <= NEAR)
+        if region == "xf":
+            assert np.all(np.abs(pts @ s.segment.HT.T - XF_DEFAULT) <= np.array(NEAR) + 1e-12)
+    two = reference_sample(s, 50, "all", seed=7, batch=200_000, workers=2)
+    assert np.array_equal(two[0], reference_sample(s, 50, "all", seed=7, batch=200_000)[0])
