@@ -561,16 +561,26 @@ def needed_bounds(system: System, A: np.ndarray, b: np.ndarray, times: np.ndarra
     return system.u_max - adjacent_max(continuous_bound(system, A, b, times, np.zeros(len(times)))[1])
 
 
+# a subset of certificate lines whose polygon spans more q than this (rad) proves nothing here: the
+# polytope's own shadow spans a few radians, and a nearly parallel pair of lines left by the pruning can
+# put a vertex at q ~ 1e10, where the exact extremum's scan over the sine's periods never ends (seen on
+# system 17, n = 8)
+LINES_Q_SPAN_MAX = 1e3
+
+
 def _lines_worst(system: System, lines, subset) -> float:
-    """max |u| over the polygon of the certificate lines in `subset` (inf if it is unbounded)."""
+    """max |u| over the polygon of the certificate lines in `subset` (inf if it is unbounded, or spans
+    more than `LINES_Q_SPAN_MAX` in q: then the subset proves nothing, and the pruning keeps the line)."""
     from .certificate import lines_to_vertices, polygon_torque_range, positively_spanning
 
     p = system.pendulum
     N = np.array([lines[i][0] for i in subset])
     if len(N) < 3 or not positively_spanning(N):
         return np.inf
-    hi, _, lo, _ = polygon_torque_range(lines_to_vertices(N, np.array([lines[i][1] for i in subset])),
-                                        p.inertia, p.gravity_torque)
+    vertices = lines_to_vertices(N, np.array([lines[i][1] for i in subset]))
+    if len(vertices) == 0 or np.ptp(vertices[:, 0]) > LINES_Q_SPAN_MAX:
+        return np.inf
+    hi, _, lo, _ = polygon_torque_range(vertices, p.inertia, p.gravity_torque)
     return max(hi, -lo)
 
 

@@ -41,6 +41,25 @@ def test_positively_spanning_known_cases():
     assert not positively_spanning(np.array([[1, 0], [-1, 0]], float))  # a strip
 
 
+def test_certificate_lines_spanning_too_far_in_q_prove_nothing_and_return_at_once():
+    """A nearly parallel pair of lines (what the certificate's pruning can leave) puts a vertex far out
+    in q (here 1e7; 1e10 on system 17, n = 8), and the exact extremum scans every sine period on the way
+    (13 s here; 1e10 never ends). `_lines_worst` refuses such a subset (inf: it proves nothing, so the
+    pruning keeps the line) at once, and still evaluates a normal polygon exactly."""
+    from paamp_bench.certify import LINES_Q_SPAN_MAX, _lines_worst
+
+    s = get_system(17)
+    eps = 1e-7  # qdd <= 1 - eps q, qdd >= -1 + eps q and q >= 0: a wedge closing at q = 1e7
+    far = [(np.array([eps, 1.0]), 1.0), (np.array([eps, -1.0]), 1.0), (np.array([-1.0, 0.0]), 0.0)]
+    verts = lines_to_vertices(np.array([n for n, _ in far]), np.array([c for _, c in far]))
+    assert np.ptp(verts[:, 0]) > LINES_Q_SPAN_MAX  # the polygon reaches q = 1e7
+    assert _lines_worst(s, far, range(3)) == np.inf  # the scan would have given 1.081 after 13 s
+    box = [(np.array([1.0, 0.0]), 1.0), (np.array([-1.0, 0.0]), 0.0), (np.array([0.0, 1.0]), 2.0),
+           (np.array([0.0, -1.0]), 2.0)]  # q in [0, 1], qdd in [-2, 2]: max |u| = 0.2 + g sin 1 m l
+    p = s.pendulum
+    assert _lines_worst(s, box, range(4)) == pytest.approx(2 * p.inertia + p.gravity_torque * np.sin(1.0))
+
+
 def test_polygon_torque_range_against_dense_evaluation(rng):
     """Max and min of 0.1 qdd + 0.981 sin q over polygons, against a dense grid of their boundary
     (the extremes of a function with no interior critical point along qdd lie on the boundary)."""
