@@ -11,6 +11,7 @@ uses a 1 ms shift (our solves take milliseconds).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -135,16 +136,24 @@ def table_order_family() -> pd.DataFrame:
         row = {"W #": sid, "pair of": _pair_of(sid), "n": s.n, "T (s)": s.T, "u_max (Nm)": s.u_max}
         if f is None:
             row.update({"m": f"no library yet (decompose --system {sid})", "rows (median)": "", "coverage": "",
-                        "near x0": "", "near xf": "", "build (s)": "", "certificate (s)": ""})
+                        "near x0": "", "near xf": "", "build (s)": "", "certificate (s)": "", "workers": ""})
         else:
             st, cov = f.get("stats", {}), f.get("coverage") or {}
             row.update({"m": st.get("m"), "rows (median)": st.get("rows_median"),
                         "coverage": _fmt(cov.get("coverage_of_W_d"), 3),
                         "near x0": _fmt(cov.get("coverage_near_x0"), 3), "near xf": _fmt(cov.get("coverage_near_xf"), 3),
                         "build (s)": _fmt(st.get("build_seconds"), 0),
-                        "certificate (s)": _fmt(f.get("certificate_seconds"), 0)})
+                        "certificate (s)": _fmt(f.get("certificate_seconds"), 0),
+                        "workers": _build_workers(library_path(sid))})
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def _build_workers(path) -> int | str:
+    """The worker processes a library's build ran on (its stored meta), or "" if it does not say."""
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(str(data["meta"][()])) if "meta" in data.files else {}
+    return meta.get("workers", "")
 
 
 def table_library_stats(facts_by_role: dict[str, dict[int, dict | None]]) -> pd.DataFrame:
@@ -781,7 +790,8 @@ SECTIONS = (
      "shows the medians."),
     ("order_family", "The Bezier-order family's libraries",
      "Systems 9-20 (`paamp_bench/systems.json`), built by `decompose --system K` with the default method "
-     "(ellipsoid-band, seed 0) on 2 workers; coverage is of each system's own held-out reference sample of W_d; "
+     "(ellipsoid-band, seed 0) on the worker processes `workers` says (two builds side by side on one worker "
+     "each from system 14 on); coverage is of each system's own held-out reference sample of W_d; "
      "`pair of` is the Table-I system with the same (T, u_max). Their cells enter the Bezier-order family above "
      "and no other table."),
     ("bnb_rules", "Branch-and-bound: what each rule earns",
