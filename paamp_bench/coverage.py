@@ -59,11 +59,11 @@ def proposal_name(system: System) -> str:
 
 
 class Proposal:
-    """A region that contains W_d n (region box), uniform points in it, and its volume.
+    """A region that contains the points of W_d in the region box, uniform points in it, and its volume.
 
     `box`: the region's box. `parallelepiped`: omega = L v with v = (q0, c_0, y), y_i = c_{i+1} - c_i
     (L is unit lower triangular, so uniform in v is uniform in omega). qdd(t_k) = (M y)_k depends on y
-    alone, and a point of W_d has |u_max| >= |m l^2 qdd_k + m g l sin q_k|, so |(M y)_k| <= beta =
+    alone, and a point of W_d has u_max >= |m l^2 qdd_k + m g l sin q_k|, so |(M y)_k| <= beta =
     (u_max + m g l) / (m l^2) at every sample k. With S the n - 2 sample rows of M of largest |det M_S|,
     the proposal is (q0, c_0) in the region's box in those coordinates and w = M_S y in [-beta, beta]^(n-2):
     a parallelepiped that contains every point of W_d in the region box (W_d is inside it by the bound
